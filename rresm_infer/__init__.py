@@ -1,0 +1,1 @@
+"""rresm-infer: depth in millimetres from a stereo endoscope."""
