@@ -1,0 +1,170 @@
+"""Stereo evaluation metrics: disparity errors against ground truth, and the SCARED depth MAE.
+
+Pure numpy functions; nothing here reads files or runs a model.
+
+Conventions
+-----------
+- A ground-truth (GT) pixel is one where ``0 < gt < max_disparity`` (NaN / inf / <= 0 = unknown). Optional masks
+  (e.g. non-occluded) restrict that set further.
+- A prediction is *valid* where it is finite and > 0. A missing prediction (NaN, inf, <= 0) is never ignored:
+  for EPE and RMS it counts as disparity 0, so its error is the GT disparity itself; for Bad-n and D1 it is always an
+  error, whatever the GT (a small GT disparity would otherwise make "no answer" look like a good one).
+  ``coverage`` says how many GT pixels had a valid prediction, ``epe_valid`` is the EPE over those pixels only
+  (the number sparse methods such as raw SGBM usually quote).
+- Bad-n and D1 are percentages (0..100); ``coverage`` is a fraction (0..1). Every metric over an empty set is NaN.
+"""
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from collections.abc import Hashable, Iterable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+DEFAULT_MAX_DISPARITY = 192.0
+MIN_GT_COVERAGE = 0.10  # SCARED frames whose GT covers less than this fraction of the image are skipped
+BAD_THRESHOLDS_PX = (1.0, 2.0, 3.0)
+D1_ABS_PX = 3.0
+D1_REL = 0.05
+
+
+@dataclass(frozen=True)
+class DisparityMetrics:
+    """Disparity errors over one set of GT pixels (see the module docstring for the conventions)."""
+
+    n_gt: int  # number of GT pixels evaluated
+    coverage: float  # fraction of GT pixels with a valid prediction
+    epe: float  # mean |d_pred - d_gt| (px), missing prediction = 0
+    epe_valid: float  # mean |d_pred - d_gt| (px) over GT pixels with a valid prediction only
+    rms: float  # sqrt(mean (d_pred - d_gt)^2) (px), missing prediction = 0
+    bad1: float  # % of GT pixels with |err| > 1 px or no prediction
+    bad2: float  # % with |err| > 2 px or no prediction
+    bad3: float  # % with |err| > 3 px or no prediction
+    d1: float  # % with (|err| > 3 px and |err| > 5 % of d_gt) or no prediction (KITTI D1)
+
+    def as_dict(self, prefix: str = "") -> dict[str, float]:
+        return {f"{prefix}{k}": float(v) for k, v in asdict(self).items()}
+
+
+def ground_truth_mask(gt: np.ndarray, max_disparity: float = DEFAULT_MAX_DISPARITY) -> np.ndarray:
+    """Boolean mask of usable GT disparity: finite and ``0 < gt < max_disparity``."""
+    gt = np.asarray(gt)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(gt) & (gt > 0) & (gt < max_disparity)
+
+
+def valid_prediction_mask(pred: np.ndarray) -> np.ndarray:
+    """Boolean mask of valid predictions: finite and > 0."""
+    pred = np.asarray(pred)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(pred) & (pred > 0)
+
+
+def _check_same_shape(*arrays: np.ndarray | None) -> None:
+    shapes = {a.shape for a in arrays if a is not None}
+    if len(shapes) > 1:
+        raise ValueError(f"maps of different shapes: {sorted(shapes)}")
+
+
+def disparity_metrics(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    mask: np.ndarray | None = None,
+    max_disparity: float = DEFAULT_MAX_DISPARITY,
+) -> DisparityMetrics:
+    """EPE, RMS, Bad-1/2/3, D1 and coverage of ``pred`` over GT pixels (``ground_truth_mask(gt) & mask``).
+
+    With ``e = |d_pred - d_gt|`` (``d_pred = 0`` where the prediction is missing) over the N evaluated pixels:
+    EPE = sum(e) / N, RMS = sqrt(sum(e^2) / N), Bad-n = 100 * #(e > n or missing) / N,
+    D1 = 100 * #((e > 3 and e > 0.05 * d_gt) or missing) / N, coverage = #valid / N.
+    """
+    pred = np.asarray(pred, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    mask = None if mask is None else np.asarray(mask, dtype=bool)
+    _check_same_shape(pred, gt, mask)
+    sel = ground_truth_mask(gt, max_disparity)
+    if mask is not None:
+        sel &= mask
+    d_gt = gt[sel]
+    n = int(d_gt.size)
+    if n == 0:
+        nan = math.nan
+        return DisparityMetrics(0, nan, nan, nan, nan, nan, nan, nan, nan)
+    valid = valid_prediction_mask(pred)[sel]
+    d_pred = np.where(valid, pred[sel], 0.0)
+    err = np.abs(d_pred - d_gt)
+    missing = ~valid
+
+    def percent(wrong: np.ndarray) -> float:
+        return 100.0 * float(np.count_nonzero(wrong | missing)) / n
+
+    bad1, bad2, bad3 = (percent(err > t) for t in BAD_THRESHOLDS_PX)
+    return DisparityMetrics(
+        n_gt=n,
+        coverage=float(np.count_nonzero(valid)) / n,
+        epe=float(err.mean()),
+        epe_valid=float(err[valid].mean()) if valid.any() else math.nan,
+        rms=float(np.sqrt(np.mean(err**2))),
+        bad1=bad1,
+        bad2=bad2,
+        bad3=bad3,
+        d1=percent((err > D1_ABS_PX) & (err > D1_REL * d_gt)),
+    )
+
+
+def disparity_report(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    nonoccluded: np.ndarray | None = None,
+    max_disparity: float = DEFAULT_MAX_DISPARITY,
+) -> dict[str, DisparityMetrics]:
+    """Metrics over all GT pixels (``"all"``) and, when a non-occluded mask is given, over those only (``"noc"``)."""
+    report = {"all": disparity_metrics(pred, gt, None, max_disparity)}
+    if nonoccluded is not None:
+        report["noc"] = disparity_metrics(pred, gt, nonoccluded, max_disparity)
+    return report
+
+
+def depth_mae(
+    pred_depth: np.ndarray,
+    gt_depth: np.ndarray,
+    min_gt_coverage: float = MIN_GT_COVERAGE,
+) -> float | None:
+    """SCARED per-frame depth error: mean |Z_pred - Z_gt| (mm) over the GT pixels (finite, > 0) of one frame.
+
+    Returns None when the GT covers less than ``min_gt_coverage`` of the frame's pixels (SCARED skips such frames).
+    A missing predicted depth (NaN, inf, <= 0) counts as Z_pred = 0, i.e. it costs the full GT depth, in line with
+    the disparity rule: a method cannot lower its error by declining to answer.
+    """
+    pred = np.asarray(pred_depth, dtype=np.float64)
+    gt = np.asarray(gt_depth, dtype=np.float64)
+    _check_same_shape(pred, gt)
+    sel = valid_prediction_mask(gt)  # same rule for "known depth": finite and > 0
+    if not sel.any() or np.count_nonzero(sel) < min_gt_coverage * gt.size:
+        return None
+    z_pred = np.where(valid_prediction_mask(pred), pred, 0.0)[sel]
+    return float(np.mean(np.abs(z_pred - gt[sel])))
+
+
+def _usable(value: float | None) -> bool:
+    return value is not None and math.isfinite(value)
+
+
+def keyframe_means(frames: Iterable[tuple[Hashable, float | None]]) -> dict[Hashable, float]:
+    """Mean per-frame MAE of each keyframe, from ``(keyframe_key, frame_mae)`` items; skipped frames (None/NaN) are
+    left out, and a keyframe with no usable frame is absent from the result."""
+    by_keyframe: dict[Hashable, list[float]] = defaultdict(list)
+    for key, mae in frames:
+        if _usable(mae):
+            by_keyframe[key].append(float(mae))
+    return {key: float(np.mean(values)) for key, values in by_keyframe.items()}
+
+
+def scared_mae(frames: Iterable[tuple[Hashable, float | None]]) -> float:
+    """SCARED score: plain mean over keyframes of the per-keyframe mean frame MAE (mm); NaN when no frame is usable.
+
+    Each keyframe weighs the same however many frames it has: score = (1/K) * sum_k mean_{f in k} MAE_f.
+    """
+    means = keyframe_means(frames)
+    return float(np.mean(list(means.values()))) if means else math.nan
