@@ -1,0 +1,143 @@
+"""Export a checkpoint to one plain ONNX graph that onnxruntime runs on any CPU or GPU with no custom operator.
+
+    python -m export.export_onnx CHECKPOINT.pt --out models/rresm_default.onnx [--version 0.1.0] [--verify]
+
+The graph's contract, which the runtime relies on:
+  inputs  ``left``, ``right``: float32 [N, 3, H, W], RGB in [0, 1]; N, H, W dynamic, H and W multiples of pad_multiple
+  output  ``disparity``: float32 [N, 1, H, W], pixels, left view, at input resolution
+  ``metadata_props``: model_name, model_version, config, config_json, max_disparity, pad_multiple, input_color_order,
+  input_range, source_checkpoint_sha256, training_data, training_steps
+Only the standard ONNX domain, no Loop / Scan / If, opset 17.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+
+from .rresm import RRESM
+from .train import build_model, file_sha256, load_checkpoint
+
+OPSET = 17
+FORBIDDEN_OPS = {"Loop", "Scan", "If"}
+INPUT_NAMES, OUTPUT_NAME = ("left", "right"), "disparity"
+
+
+class Exportable(torch.nn.Module):
+    """The eval-mode network with the graph's input and output names; only the refined output."""
+
+    def __init__(self, model: RRESM) -> None:
+        super().__init__()
+        self.model = model.eval()
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        return self.model(left, right)
+
+
+def deployed_parameter_count(model: RRESM) -> int:
+    """Parameters the inference graph uses: all but the pred0 head, which only the training loss reads."""
+    return sum(p.numel() for name, p in model.named_parameters() if not name.startswith("head0."))
+
+
+def export_model(model: RRESM, path: str | Path, metadata: dict[str, str], sample_size: tuple[int, int] | None = None) -> onnx.ModelProto:
+    """Trace ``model`` to ``path`` with dynamic N, H, W; then add metadata and check the contract."""
+    path = Path(path)
+    multiple = model.config.pad_multiple
+    h, w = sample_size or (2 * multiple, 7 * multiple)
+    sample = (torch.rand(1, 3, h, w), torch.rand(1, 3, h, w))
+    dynamic = {name: {0: "N", 2: "H", 3: "W"} for name in (*INPUT_NAMES, OUTPUT_NAME)}
+    tmp = path.with_suffix(".tmp.onnx")
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and tracer notices
+        torch.onnx.export(
+            Exportable(model), sample, str(tmp), input_names=list(INPUT_NAMES), output_names=[OUTPUT_NAME],
+            dynamic_axes=dynamic, opset_version=OPSET, do_constant_folding=True, dynamo=False,
+        )
+    graph = onnx.load(str(tmp))
+    tmp.unlink()
+    for key, value in metadata.items():
+        graph.metadata_props.append(onnx.StringStringEntryProto(key=key, value=str(value)))
+    check_graph(graph)
+    tmp_final = path.with_suffix(".part")
+    onnx.save(graph, str(tmp_final))
+    tmp_final.replace(path)
+    return graph
+
+
+def check_graph(graph: onnx.ModelProto) -> None:
+    """onnx.checker with full_check, the standard domain only, and no control flow."""
+    onnx.checker.check_model(graph, full_check=True)
+    ops = {(n.domain or "ai.onnx", n.op_type) for n in graph.graph.node}
+    foreign = sorted(f"{d}:{o}" for d, o in ops if d != "ai.onnx")
+    if foreign:
+        raise ValueError(f"graph uses operators outside the standard domain: {foreign}")
+    control = sorted({o for _, o in ops} & FORBIDDEN_OPS)
+    if control:
+        raise ValueError(f"graph uses control-flow operators: {control}")
+    if [i.name for i in graph.graph.input] != list(INPUT_NAMES) or [o.name for o in graph.graph.output] != [OUTPUT_NAME]:
+        raise ValueError("graph inputs/outputs do not follow the contract")
+
+
+def initializer_bytes(graph: onnx.ModelProto) -> int:
+    return sum(onnx.numpy_helper.to_array(t).nbytes for t in graph.graph.initializer)
+
+
+def parity(model: RRESM, onnx_path: str | Path, pairs: list[tuple[np.ndarray, np.ndarray]]) -> list[float]:
+    """max |torch - onnxruntime| disparity (px) for each pair of [N, 3, H, W] float32 arrays."""
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    model.eval()
+    out = []
+    for left, right in pairs:
+        with torch.no_grad():
+            ref = model(torch.from_numpy(left), torch.from_numpy(right)).numpy()
+        got = session.run([OUTPUT_NAME], {"left": left, "right": right})[0]
+        out.append(float(np.abs(ref - got).max()))
+    return out
+
+
+def checkpoint_metadata(ckpt_path: str | Path, ckpt: dict, version: str) -> dict[str, str]:
+    config = ckpt["config"]
+    return {
+        "model_name": "RRESM",
+        "model_version": version,
+        "config": config["name"],
+        "config_json": json.dumps(config, sort_keys=True),
+        "max_disparity": str(config["max_disparity"]),
+        "pad_multiple": str(config["pad_multiple"]),
+        "input_color_order": "RGB",
+        "input_range": "0..1",
+        "source_checkpoint_sha256": file_sha256(ckpt_path),
+        "training_data": str(ckpt.get("training_data", "none (untrained)")),
+        "training_steps": str(ckpt.get("step", 0)),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoint", help=".pt with {config, state_dict} (train.py's model.pt)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--version", default="0.1.0")
+    p.add_argument("--verify", action="store_true", help="parity against PyTorch on random pairs at two sizes")
+    args = p.parse_args(argv)
+    ckpt = load_checkpoint(args.checkpoint)
+    model = build_model(ckpt).eval()
+    graph = export_model(model, args.out, checkpoint_metadata(args.checkpoint, ckpt, args.version))
+    size, params = Path(args.out).stat().st_size, deployed_parameter_count(model)
+    print(f"wrote {args.out}: {size / 1e6:.2f} MB, {params} deployed parameters ({size / (4 * params):.3f} x 4 B each), "
+          f"{len(graph.graph.node)} nodes")
+    if args.verify:
+        m = model.config.pad_multiple
+        rng = np.random.default_rng(0)
+        pairs = [tuple(rng.random((1, 3, h, w), dtype=np.float32) for _ in range(2)) for h, w in ((4 * m, 6 * m), (5 * m, 8 * m))]
+        print("max |disparity difference| px:", ", ".join(f"{d:.2e}" for d in parity(model, args.out, pairs)))
+
+
+if __name__ == "__main__":
+    main()

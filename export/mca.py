@@ -1,0 +1,61 @@
+"""3D Mamba Coordinate Attention (paper Sec. 3.3, Eqs. 2-5), in the form the authors released."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .mamba2 import Mamba2
+
+
+class Mamba2Block(nn.Module):
+    """The release's block around the mixer: LayerNorm -> Mamba2 -> + residual -> LayerNorm -> Linear."""
+
+    def __init__(self, channels: int, d_state: int, d_conv: int, expand: int) -> None:
+        super().__init__()
+        self.norm_in = nn.LayerNorm(channels)
+        self.mixer = Mamba2(channels, d_state=d_state, d_conv=d_conv, expand=expand, headdim=channels)
+        self.norm_out = nn.LayerNorm(channels)
+        self.proj = nn.Linear(channels, channels)
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.norm_out(self.mixer(self.norm_in(s)) + s))  # [N, L, C]
+
+
+class BiMamba2(nn.Module):
+    """Bidirectional scan: fwd(s) + bwd(s reversed) reversed back, two blocks with their own weights."""
+
+    def __init__(self, channels: int, d_state: int = 128, d_conv: int = 4, expand: int = 8) -> None:
+        super().__init__()
+        self.fwd = Mamba2Block(channels, d_state, d_conv, expand)
+        self.bwd = Mamba2Block(channels, d_state, d_conv, expand)
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return self.fwd(s) + self.bwd(s.flip(1)).flip(1)  # [N, L, C]
+
+
+class MCA(nn.Module):
+    """Axis-wise descriptors of a [N, C, D, H, W] volume, Bi-Mamba2 over the [D | H | W] tokens, re-weighting.
+
+    Release form (differs from the paper's Eqs. 2-3, see the model card): instance-normalised input; per axis a max
+    over the two other axes and a Linear(C, C); no sigmoid before the concat; sigmoid after the Bi-Mamba2 and again
+    after the split; output = normed input * a_D * a_H * a_W (Eq. 5), no residual inside.
+    """
+
+    def __init__(self, channels: int, d_state: int = 128, d_conv: int = 4, expand: int = 8) -> None:
+        super().__init__()
+        self.norm = nn.InstanceNorm3d(channels)
+        self.proj_d = nn.Linear(channels, channels)
+        self.proj_h = nn.Linear(channels, channels)
+        self.proj_w = nn.Linear(channels, channels)
+        self.mamba = BiMamba2(channels, d_state, d_conv, expand)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.norm(x)  # [N, C, D, H, W]
+        d, h, w = x.shape[2:]
+        z_d = self.proj_d(x.amax(dim=(3, 4)).transpose(1, 2))  # Eq. 2, [N, D, C]
+        z_h = self.proj_h(x.amax(dim=(2, 4)).transpose(1, 2))  # [N, H, C]
+        z_w = self.proj_w(x.amax(dim=(2, 3)).transpose(1, 2))  # [N, W, C]
+        tokens = torch.cat([z_d, z_h, z_w], 1)  # Eq. 3, [N, D + H + W, C]
+        a = torch.sigmoid(self.mamba(tokens))  # Eq. 4
+        a_d, a_h, a_w = (torch.sigmoid(t).transpose(1, 2) for t in torch.split(a, [d, h, w], 1))  # [N, C, n] each
+        return x * a_d[..., :, None, None] * a_h[..., None, :, None] * a_w[..., None, None, :]  # Eq. 5

@@ -1,0 +1,38 @@
+"""Disparity regression: a 3D head per stage, then the soft-argmin expectation over disparities."""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .aggregation import convbn3d
+
+
+class DisparityHead(nn.Module):
+    """[N, c, D, h, w] cost features -> [N, 1, H, W] disparity in pixels of the full-resolution input.
+
+    mode "full" (the release): trilinear upsample of the cost to [max_disp, H, W], softmax over all max_disp
+    disparities, expectation over d = 0..max_disp-1. Memory: max_disp x H x W floats (1 GB at 1024x1280).
+    mode "quarter": softmax over the D = max_disp/4 planes at 1/4, expectation of 4 d, bilinear upsample of the
+    disparity map; 16 x less memory and work, at the cost of sub-quarter-pixel detail that HFDO is there to restore.
+    """
+
+    def __init__(self, c: int, max_disp: int, mode: str = "full") -> None:
+        super().__init__()
+        if mode not in ("full", "quarter"):
+            raise ValueError(f"unknown regression mode {mode!r}")
+        self.max_disp, self.mode = max_disp, mode
+        self.head = nn.Sequential(convbn3d(c, c), nn.Conv3d(c, 1, 3, 1, 1, bias=False))
+
+    def forward(self, cost: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        logits = self.head(cost)  # [N, 1, D, h, w]
+        if self.mode == "full":
+            logits = F.interpolate(logits, size=(self.max_disp, *size), mode="trilinear", align_corners=False)
+            prob = torch.softmax(logits[:, 0], 1)  # [N, max_disp, H, W]
+            values = torch.arange(self.max_disp, dtype=prob.dtype, device=prob.device)
+            return (prob * values.view(1, -1, 1, 1)).sum(1, keepdim=True)  # [N, 1, H, W]
+        prob = torch.softmax(logits[:, 0], 1)  # [N, D, h, w]
+        scale = self.max_disp / prob.shape[1]
+        values = torch.arange(prob.shape[1], dtype=prob.dtype, device=prob.device) * scale
+        disp = (prob * values.view(1, -1, 1, 1)).sum(1, keepdim=True)  # [N, 1, h, w], full-resolution pixels
+        return F.interpolate(disp, size=size, mode="bilinear", align_corners=False)  # [N, 1, H, W]

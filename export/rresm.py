@@ -1,0 +1,71 @@
+"""RRESM: the model file only wires the stages together (feature -> cost volume -> aggregation -> regression -> HFDO)."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from .aggregation import CostAggregation
+from .config import RRESMConfig
+from .cost_volume import build_gwc_volume
+from .feature import FeatureNet
+from .hfdo import HFDO
+from .regression import DisparityHead
+
+
+class Predictions(NamedTuple):
+    """The three supervised stages (paper Sec. 3.5): d_f (pred0), d_cg (pred1), d_dr (refined); [N, 1, H, W] px."""
+
+    pred0: torch.Tensor
+    pred1: torch.Tensor
+    refined: torch.Tensor
+
+
+class RRESM(nn.Module):
+    """left, right: [N, 3, H, W] RGB in [0, 1], H and W multiples of ``config.pad_multiple``.
+
+    Training mode returns all three stages; eval mode returns only the refined disparity [N, 1, H, W], so the
+    pred0 head (a training-only branch) never reaches the exported graph.
+    """
+
+    def __init__(self, config: RRESMConfig) -> None:
+        super().__init__()
+        self.config = config
+        mamba = dict(d_state=config.mamba_d_state, d_conv=config.mamba_d_conv, expand=config.mamba_expand)
+        self.feature = FeatureNet(config.feature_channels, config.decoder_width)
+        self.aggregation = CostAggregation(config.groups, config.cost_channels, config.use_mca, **mamba)
+        self.head0 = DisparityHead(config.cost_channels, config.max_disparity, config.regression)
+        self.head1 = DisparityHead(config.cost_channels, config.max_disparity, config.regression)
+        self.hfdo = HFDO(self.feature.context_channels, config.hfdo_channels, config.omega) if config.use_hfdo else None
+        if config.freeze_encoder:
+            self.feature.encoder.requires_grad_(False)
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> Predictions | torch.Tensor:
+        size = left.shape[-2:]
+        n = left.shape[0]
+        # Both views through the feature net as one batch: one pass, the same weights.
+        features, context = self.feature(torch.cat([left, right], 0))  # [2N, C, H/4, W/4], [2N, 96, H/4, W/4]
+        volume = build_gwc_volume(features[:n], features[n:], self.config.max_disparity // 4, self.config.groups)
+        cost0, cost1 = self.aggregation(volume)  # [N, c, D, H/4, W/4] each
+        pred1 = self.head1(cost1, size)
+        refined = self.hfdo(pred1, context[:n]) if self.hfdo is not None else pred1
+        if not self.training:
+            return refined
+        return Predictions(self.head0(cost0, size), pred1, refined)
+
+    def train(self, mode: bool = True) -> "RRESM":
+        super().train(mode)
+        if self.config.freeze_encoder:
+            self.feature.encoder.eval()  # a frozen encoder keeps its BatchNorm statistics too
+        return self
+
+    def parameter_groups(self, lr: float) -> list[dict]:
+        """Adam groups: the encoder at ``encoder_lr_scale`` x lr (the release), the rest at lr."""
+        encoder = [p for p in self.feature.encoder.parameters() if p.requires_grad]
+        ids = {id(p) for p in self.feature.encoder.parameters()}
+        rest = [p for p in self.parameters() if id(p) not in ids and p.requires_grad]
+        groups = [{"params": rest, "lr": lr}]
+        if encoder:
+            groups.append({"params": encoder, "lr": lr * self.config.encoder_lr_scale})
+        return groups

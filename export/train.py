@@ -1,0 +1,235 @@
+"""Train a named RRESM config on a mix of data sources.
+
+    python -m export.train --config rresm_small --data synthetic:20000 --steps 2000 --out ~/runs/small
+    torchrun --nproc-per-node 4 -m export.train --config rresm --data scared:/data/scared ...   (DDP)
+
+Checkpoints (``latest.pt``, resumable, and ``model.pt``, weights + config) go to ``--out``, with a CSV log
+(``log.csv``: step, losses, learning rate, seconds per step, validation EPE). Loading uses
+``torch.load(weights_only=True)`` only.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import math
+import os
+import random
+import time
+from contextlib import nullcontext
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+
+from .config import get_config
+from .loss import stage_losses
+from .rresm import RRESM
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """A checkpoint saved by this module: tensors, numbers, strings and the config as a plain dict."""
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def build_model(ckpt_or_config) -> RRESM:
+    """RRESM from a config name, a config, or a checkpoint dict (``{"config": ..., "state_dict": ...}``)."""
+    from .config import RRESMConfig
+
+    if isinstance(ckpt_or_config, str):
+        return RRESM(get_config(ckpt_or_config))
+    if isinstance(ckpt_or_config, RRESMConfig):
+        return RRESM(ckpt_or_config)
+    model = RRESM(RRESMConfig.from_dict(ckpt_or_config["config"]))
+    model.load_state_dict(ckpt_or_config["state_dict"])
+    return model
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def bf16_autocast_helps() -> bool:
+    """bf16 autocast on CPUs with native bf16 (AVX512-BF16 / AMX) roughly halves 3D-conv time; elsewhere it is slower."""
+    try:
+        return torch.backends.cpu.get_cpu_capability() in ("AVX512", "AVX512_BF16", "AMX") and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def autocast_context(device: torch.device, bf16: bool):
+    if not bf16:
+        return nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+@torch.no_grad()
+def validate(model: RRESM, data: Dataset, device: torch.device, bf16: bool, max_disp: int) -> float:
+    """Mean end-point error (px) of the refined output over 0 < gt < max_disp, pixels pooled over the set."""
+    was_training = model.training
+    model.eval()
+    err, count = 0.0, 0
+    for i in range(len(data)):
+        item = data[i]
+        left, right = item["left"][None].to(device), item["right"][None].to(device)
+        gt = item["disparity"].to(device)
+        with autocast_context(device, bf16):
+            pred = model(left, right)[0, 0].float()
+        mask = (gt > 0) & (gt < max_disp)
+        err += float((pred[mask] - gt[mask]).abs().sum())
+        count += int(mask.sum())
+    model.train(was_training)
+    return err / max(count, 1)
+
+
+def save_atomic(obj: dict, path: Path) -> None:
+    tmp = path.with_suffix(path.suffix + ".part")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="rresm_small", help="named config (export/config.py)")
+    p.add_argument("--data", default="synthetic:20000", help="data spec, e.g. synthetic:20000,folder:/path,scared:/path")
+    p.add_argument("--val", default="synthetic-val:16", help="validation spec (synthetic-val uses a held-out seed)")
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--batch", type=int, default=2, help="per process")
+    p.add_argument("--crop", default="256x512", help="HxW random crop")
+    p.add_argument("--lr", type=float, default=1e-3, help="release 1e-3, paper 1e-4")
+    p.add_argument("--out", required=True, help="checkpoint folder (keep it outside the repository)")
+    p.add_argument("--resume", default=None, help="latest.pt to continue, or a model.pt to start from")
+    p.add_argument("--val-every", type=int, default=200)
+    p.add_argument("--save-every", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--bf16", choices=("auto", "on", "off"), default="auto")
+    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def train(args: argparse.Namespace) -> Path:
+    distributed = "RANK" in os.environ and "WORLD_SIZE" in os.environ
+    if distributed:
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        rank, world = dist.get_rank(), dist.get_world_size()
+        local_rank = int(os.environ.get("LOCAL_RANK", 0))
+    else:
+        rank, world, local_rank = 0, 1, 0
+    device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    seed_everything(args.seed + rank)
+    out = Path(args.out).expanduser()
+    out.mkdir(parents=True, exist_ok=True)
+
+    from .datasets import build_dataset  # torch + data deps only when training
+
+    crop = tuple(int(v) for v in args.crop.lower().split("x"))
+    config = get_config(args.config)
+    start_step, ckpt = 0, None
+    if args.resume:
+        ckpt = load_checkpoint(args.resume)
+        config = type(config).from_dict(ckpt["config"])
+    model = RRESM(config).to(device)
+    if device.type == "cuda" and distributed:
+        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)  # the release's SyncBN
+    optimizer = torch.optim.Adam(model.parameter_groups(args.lr), betas=(0.9, 0.999))
+    if ckpt is not None:
+        model.load_state_dict(ckpt["state_dict"])
+        if "optimizer" in ckpt:  # a latest.pt: continue where it stopped
+            optimizer.load_state_dict(ckpt["optimizer"])
+            start_step = int(ckpt["step"])
+    ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None) if distributed else model
+
+    bf16 = args.bf16 == "on" or (args.bf16 == "auto" and device.type == "cpu" and bf16_autocast_helps())
+    train_set = build_dataset(args.data, crop=crop, seed=args.seed, train=True)
+    val_set = build_dataset(args.val, crop=crop, seed=args.seed, train=False) if args.val and rank == 0 else None
+    sampler = DistributedSampler(train_set, num_replicas=world, rank=rank, seed=args.seed) if distributed else None
+    generator = torch.Generator().manual_seed(args.seed)
+    loader = DataLoader(
+        train_set, batch_size=args.batch, shuffle=sampler is None, sampler=sampler, num_workers=args.workers,
+        drop_last=True, generator=generator, persistent_workers=args.workers > 0,
+    )
+
+    log_path = out / "log.csv"
+    new_log = not log_path.exists() or start_step == 0
+    log = open(log_path, "w" if new_log else "a", newline="")
+    writer = csv.writer(log)
+    if new_log and rank == 0:
+        writer.writerow(["step", "loss", "loss_pred0", "loss_pred1", "loss_refined", "lr", "sec_per_step", "val_epe"])
+    progress = None
+    if rank == 0 and not args.no_progress:
+        from tqdm import tqdm
+
+        progress = tqdm(total=args.steps, initial=start_step, unit="step", dynamic_ncols=True)
+
+    def checkpoint(step: int) -> None:
+        state = {"config": config.to_dict(), "state_dict": model.state_dict(), "step": step}
+        save_atomic({**state, "optimizer": optimizer.state_dict()}, out / "latest.pt")
+        save_atomic({**state, "training_data": args.data, "crop": list(crop), "batch": args.batch * world}, out / "model.pt")
+
+    step, epoch = start_step, 0
+    ddp.train()
+    while step < args.steps:
+        if sampler is not None:
+            sampler.set_epoch(epoch)
+        for batch in loader:
+            if step >= args.steps:
+                break
+            t0 = time.perf_counter()
+            left, right = batch["left"].to(device), batch["right"].to(device)
+            gt = batch["disparity"].to(device)
+            with autocast_context(device, bf16):
+                pred = ddp(left, right)
+            loss, parts = stage_losses(pred, gt, config.max_disparity)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            step += 1
+            dt = time.perf_counter() - t0
+            if rank == 0:
+                val_epe = ""
+                if val_set is not None and (step % args.val_every == 0 or step == args.steps):
+                    val_epe = f"{validate(model, val_set, device, bf16, config.max_disparity):.4f}"
+                writer.writerow([step, f"{float(loss):.4f}", *(f"{float(p):.4f}" for p in parts),
+                                 optimizer.param_groups[0]["lr"], f"{dt:.3f}", val_epe])
+                log.flush()
+                if step % args.save_every == 0 or step == args.steps:
+                    checkpoint(step)
+                if progress is not None:
+                    progress.set_postfix(loss=f"{float(loss):.3f}", **({"val_epe": val_epe} if val_epe else {}))
+                    progress.update(1)
+            if not math.isfinite(float(loss)):
+                raise FloatingPointError(f"loss became {float(loss)} at step {step}")
+        epoch += 1
+    if rank == 0:
+        checkpoint(step)
+    if progress is not None:
+        progress.close()
+    log.close()
+    if distributed:
+        dist.barrier()
+        dist.destroy_process_group()
+    return out / "model.pt"
+
+
+def main(argv: list[str] | None = None) -> None:
+    train(parse_args(argv))
+
+
+if __name__ == "__main__":
+    main()
