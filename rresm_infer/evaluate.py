@@ -13,7 +13,7 @@ import json
 import math
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Literal
 
@@ -30,11 +30,11 @@ from .metrics import DEFAULT_MAX_DISPARITY, DisparityMetrics, disparity_report
 
 # (left BGR uint8 HxWx3, right BGR uint8 HxWx3) -> left-view disparity float HxW in px, NaN / <= 0 = no answer
 Predictor = Callable[[np.ndarray, np.ndarray], np.ndarray]
-Row = dict[str, str | float]
+Row = dict[str, str | float | int]
 MaskKind = Literal["occlusion", "nonoccluded"]  # which pixels the mask file marks with 255
 
 MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff")
-METRIC_NAMES = tuple(DisparityMetrics.__dataclass_fields__)
+METRIC_NAMES = tuple(f.name for f in fields(DisparityMetrics))
 MIDDLEBURY_FILES = ("im0.png", "im1.png", "disp0GT.pfm")
 
 
@@ -85,7 +85,7 @@ def find_pairs(data: Path) -> list[PairFiles]:
     """The pairs of ``data``: plain layout, one Middlebury scene, or a folder whose sub-folders are scenes."""
     data = Path(data)
     if not data.is_dir():
-        raise ImageError("no such folder", data)
+        raise ImageError("not a folder" if data.exists() else "no such folder", data)
     if (data / "left").is_dir():
         return _plain_pairs(data)
     if _is_middlebury_scene(data):
@@ -121,7 +121,7 @@ def load_sample(files: PairFiles) -> StereoSample:
     return StereoSample(files.name, left, right, gt, nonoccluded)
 
 
-def _metrics_row(report: Mapping[str, DisparityMetrics]) -> dict[str, float]:
+def _metrics_row(report: Mapping[str, DisparityMetrics]) -> dict[str, float | int]:
     """Flat metric columns: ``<metric>`` over all GT pixels, ``noc_<metric>`` over non-occluded ones (NaN if no
     mask, so every row has the same columns)."""
     row = report["all"].as_dict()
@@ -156,13 +156,13 @@ def evaluate_pairs(
     return rows
 
 
-def summarize(rows: Sequence[Row]) -> dict[str, dict[str, float]]:
+def summarize(rows: Sequence[Row]) -> dict[str, dict[str, float | int]]:
     """Per method: ``pairs`` (row count) and the mean over its rows of every numeric column, NaN entries left out
     (e.g. ``noc_*`` of pairs without a mask); NaN when no row has a value."""
-    summary: dict[str, dict[str, float]] = {}
+    summary: dict[str, dict[str, float | int]] = {}
     for method in dict.fromkeys(str(r["method"]) for r in rows):
         mine = [r for r in rows if r["method"] == method]
-        means: dict[str, float] = {"pairs": float(len(mine))}
+        means: dict[str, float | int] = {"pairs": len(mine)}
         for key in (k for k in mine[0] if k not in ("pair", "method")):
             values = np.array([float(r[key]) for r in mine])
             finite = values[np.isfinite(values)]
@@ -190,16 +190,17 @@ def _json_safe(value: object) -> object:
     return value
 
 
-def format_table(summary: Mapping[str, Mapping[str, float]]) -> str:
-    """A small fixed-width table of the headline numbers per method (Bad/D1 in %, coverage in %)."""
+def format_table(summary: Mapping[str, Mapping[str, float | int]]) -> str:
+    """A small fixed-width table of the headline numbers per method: EPE/Bad-3/D1/coverage over all GT pixels,
+    then over non-occluded ones (``nocEPEv``: EPE over answered pixels only), and milliseconds per pair."""
     columns = (("EPE", "epe"), ("bad3", "bad3"), ("D1", "d1"), ("cov%", "coverage"),
-               ("nocEPE", "noc_epe"), ("nocBad3", "noc_bad3"), ("ms", "seconds"))
+               ("nocEPE", "noc_epe"), ("nocBad3", "noc_bad3"), ("nocEPEv", "noc_epe_valid"), ("ms", "seconds"))
     scale = {"coverage": 100.0, "seconds": 1000.0}
     width = max(len("method"), *(len(m) for m in summary))
     lines = [f"{'method':<{width}} {'pairs':>5} " + " ".join(f"{h:>7}" for h, _ in columns)]
     for method, means in summary.items():
         cells = " ".join(f"{means[k] * scale.get(k, 1.0):>7.2f}" for _, k in columns)
-        lines.append(f"{method:<{width}} {int(means['pairs']):>5} {cells}")
+        lines.append(f"{method:<{width}} {means['pairs']:>5} {cells}")
     return "\n".join(lines)
 
 
@@ -248,7 +249,9 @@ def write_results(out: Path, rows: Sequence[Row], summary: Mapping[str, object])
 @click.option("--providers", default="auto", show_default=True,
               help="onnxruntime execution providers: auto, cpu, cuda or tensorrt.")
 def main(data: Path, model: Path, max_disparity: float, limit: int | None, out: Path, providers: str) -> None:
-    """Evaluate the RRESM model and StereoSGBM (filled and raw) on rectified pairs with GT disparity in DATA."""
+    """Evaluate the RRESM model and StereoSGBM (holes filled, and raw) on the rectified pairs with GT disparity in
+    DATA: left/ right/ disparity/ [occlusion/, 255 = occluded], or Middlebury scene folder(s) (im0.png im1.png
+    disp0GT.pfm [mask0nocc.png]). Writes OUT/per_pair.csv and OUT/summary.json; exit status 2 on bad input."""
     try:
         pairs = select_pairs(data, limit)  # bad data fails here, before the model is loaded
         sgbm_config = SGBMConfig()

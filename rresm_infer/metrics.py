@@ -43,8 +43,8 @@ class DisparityMetrics:
     bad3: float  # % with |err| > 3 px or no prediction
     d1: float  # % with (|err| > 3 px and |err| > 5 % of d_gt) or no prediction (KITTI D1)
 
-    def as_dict(self, prefix: str = "") -> dict[str, float]:
-        return {f"{prefix}{k}": float(v) for k, v in asdict(self).items()}
+    def as_dict(self, prefix: str = "") -> dict[str, float | int]:
+        return {f"{prefix}{k}": v for k, v in asdict(self).items()}
 
 
 def ground_truth_mask(gt: np.ndarray, max_disparity: float = DEFAULT_MAX_DISPARITY) -> np.ndarray:

@@ -115,8 +115,8 @@ def test_summarize_means_per_method_skipping_nan():
         {"pair": "a", "method": "n", "seconds": 1.0, "epe": 5.0, "noc_epe": math.nan},
     ]
     summary = summarize(rows)
-    assert summary["m"] == {"pairs": 2.0, "seconds": 2.0, "epe": 1.5, "noc_epe": 4.0}
-    assert summary["n"]["pairs"] == 1.0 and math.isnan(summary["n"]["noc_epe"])
+    assert summary["m"] == {"pairs": 2, "seconds": 2.0, "epe": 1.5, "noc_epe": 4.0}
+    assert summary["n"]["pairs"] == 1 and math.isnan(summary["n"]["noc_epe"])
     assert list(csv.DictReader(rows_to_csv(rows).splitlines()))[0]["noc_epe"] == ""
 
 
@@ -171,3 +171,46 @@ def test_cli_bad_data_is_one_line_and_exit_2(tmp_path):
     result = CliRunner().invoke(main, [str(tmp_path / "empty"), "--model", str(tmp_path / "none.onnx")])
     assert result.exit_code == 2
     assert len(result.output.strip().splitlines()) == 1 and "not an evaluation set" in result.output
+
+
+def test_cli_end_to_end_on_a_plain_layout(tmp_path, constant_model):
+    # The toy model answers 10 px everywhere, which is exactly the synthetic pairs' disparity.
+    data = write_plain_layout(tmp_path / "data", 3)
+    out = tmp_path / "out"
+    result = CliRunner().invoke(
+        main, [str(data), "--model", str(constant_model), "--limit", "2", "--out", str(out), "--providers", "cpu"]
+    )
+    assert result.exit_code == 0, result.output
+    with open(out / "per_pair.csv") as f:
+        table = list(csv.DictReader(f))
+    assert [(r["pair"], r["method"]) for r in table] == [
+        (p, m) for p in ("000", "001") for m in ("model", "sgbm_filled", "sgbm_raw")
+    ]
+    summary = json.loads((out / "summary.json").read_text())
+    model = summary["methods"]["model"]
+    assert model["pairs"] == 2 and model["epe"] == 0.0 and model["noc_d1"] == 0.0 and model["coverage"] == 1.0
+    assert summary["methods"]["sgbm_filled"]["noc_epe"] < 0.05
+    assert summary["sgbm"]["num_disparities"] == 192
+    assert "sgbm_raw" in result.output
+
+
+def test_cli_missing_model_is_one_line_and_exit_2(tmp_path):
+    data = write_plain_layout(tmp_path / "data", 1)
+    result = CliRunner().invoke(main, [str(data), "--model", str(tmp_path / "missing.onnx")])
+    assert result.exit_code == 2
+    assert len(result.output.strip().splitlines()) == 1 and "missing.onnx" in result.output
+
+
+MOTORCYCLE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "middlebury2014_motorcycle_Q"
+
+
+@pytest.mark.skipif(not MOTORCYCLE.is_dir(), reason=f"shared test data not found at {MOTORCYCLE}")
+def test_cli_on_the_middlebury_scene(tmp_path, constant_model):
+    # Odd 741 x 497 size goes through the model's padding; SGBM numbers are the real ones (see test_baseline).
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, [str(MOTORCYCLE), "--model", str(constant_model), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    methods = json.loads((out / "summary.json").read_text())["methods"]
+    assert methods["sgbm_raw"]["noc_epe_valid"] == pytest.approx(0.65, abs=0.08)
+    assert methods["sgbm_filled"]["noc_epe"] < 1.0 and methods["sgbm_filled"]["coverage"] == 1.0
+    assert methods["model"]["pairs"] == 1 and methods["model"]["epe"] > 10  # a constant 10 px is far off (9..63)
