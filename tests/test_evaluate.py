@@ -60,7 +60,8 @@ def write_plain_layout(root: Path, n: int, occlusion: bool = True, gt: bool = Tr
         if gt:
             write_uint16_png(root / "disparity" / f"{i:03d}.png", disp)
         if occlusion:
-            cv2.imwrite(str(root / "occlusion" / f"{i:03d}.png"), np.where(visible(disp.shape), 0, 255).astype(np.uint8))
+            occluded = np.where(visible(disp.shape), 0, 255).astype(np.uint8)
+            cv2.imwrite(str(root / "occlusion" / f"{i:03d}.png"), occluded)
     return root
 
 
