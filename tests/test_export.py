@@ -1,0 +1,78 @@
+"""The exported graph: contract, operators, metadata, size, and parity with PyTorch."""
+import json
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from export.config import get_config
+from export.export_onnx import check_graph, checkpoint_metadata, deployed_parameter_count, export_model, parity
+from export.rresm import RRESM
+from export.train import file_sha256
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    torch.manual_seed(0)
+    model = RRESM(get_config("rresm_small")).eval()
+    folder = tmp_path_factory.mktemp("export")
+    ckpt_path = folder / "model.pt"
+    ckpt = {"config": model.config.to_dict(), "state_dict": model.state_dict(), "step": 0, "training_data": "none"}
+    torch.save(ckpt, ckpt_path)
+    onnx_path = folder / "model.onnx"
+    graph = export_model(model, onnx_path, checkpoint_metadata(ckpt_path, ckpt, "0.0.test"))
+    return model, onnx_path, graph, ckpt_path
+
+
+def test_parity_at_two_sizes(exported):
+    model, path, _, _ = exported
+    rng = np.random.default_rng(0)
+    pairs = [tuple(rng.random((1, 3, h, w), dtype=np.float32) for _ in range(2)) for h, w in ((96, 160), (128, 224))]
+    assert max(parity(model, path, pairs)) <= 1e-3
+
+
+def test_batch_dimension_is_dynamic(exported):
+    model, path, _, _ = exported
+    rng = np.random.default_rng(1)
+    assert parity(model, path, [tuple(rng.random((2, 3, 64, 192), dtype=np.float32) for _ in range(2))])[0] <= 1e-3
+
+
+def test_operators_and_contract(exported):
+    _, path, _, _ = exported
+    graph = onnx.load(str(path))
+    check_graph(graph)
+    assert graph.opset_import[0].version == 17
+    assert {n.op_type for n in graph.graph.node}.isdisjoint({"Loop", "Scan", "If"})
+    inputs = {i.name: i.type.tensor_type for i in graph.graph.input}
+    for name in ("left", "right"):
+        dims = inputs[name].shape.dim
+        assert inputs[name].elem_type == onnx.TensorProto.FLOAT
+        assert dims[1].dim_value == 3 and all(dims[i].dim_param for i in (0, 2, 3))
+
+
+def test_metadata(exported):
+    _, path, graph, ckpt_path = exported
+    meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+    assert meta["config"] == "rresm_small" and meta["max_disparity"] == "192" and meta["pad_multiple"] == "32"
+    assert meta["input_color_order"] == "RGB" and meta["input_range"] == "0..1"
+    assert meta["source_checkpoint_sha256"] == file_sha256(ckpt_path)
+    assert meta["training_data"] == "none" and meta["model_version"] == "0.0.test"
+    assert json.loads(meta["config_json"])["groups"] == 8
+
+
+def test_no_dead_weights(exported):
+    model, path, _, _ = exported
+    size = path.stat().st_size
+    assert abs(size / (4 * deployed_parameter_count(model)) - 1) < 0.02
+    names = [i.name for i in onnx.load(str(path)).graph.initializer]
+    assert not any("head0" in n for n in names)
+
+
+def test_checker_rejects_control_flow():
+    node = onnx.helper.make_node("If", ["c"], ["y"], then_branch=onnx.helper.make_graph([], "t", [], []),
+                                 else_branch=onnx.helper.make_graph([], "e", [], []))
+    graph = onnx.helper.make_graph([node], "g", [onnx.helper.make_tensor_value_info("c", onnx.TensorProto.BOOL, [])],
+                                   [onnx.helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, None)])
+    with pytest.raises((ValueError, onnx.checker.ValidationError)):
+        check_graph(onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", 17)]))

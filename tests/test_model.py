@@ -1,0 +1,95 @@
+"""Block shapes and parameter counts against the numbers read off the authors' release (shared/rresm-reference.md)."""
+import pytest
+import torch
+
+from export.config import CONFIGS, get_config
+from export.mca import MCA
+from export.mobilenetv4 import MobileNetV4, make_divisible
+from export.rresm import RRESM
+
+
+def count(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+@pytest.fixture(scope="module")
+def rresm():
+    torch.manual_seed(0)
+    return RRESM(get_config("rresm"))
+
+
+def test_make_divisible_follows_timm():
+    assert [make_divisible(v) for v in (32 * 4, 48 * 4, 80 * 6, 3.0, 20)] == [128, 192, 480, 8, 24]
+
+
+def test_encoder_count_and_stage_shapes():
+    enc = MobileNetV4()
+    assert abs(count(enc) - 6.96e6) < 0.01e6
+    feats = enc(torch.rand(1, 3, 64, 96))
+    assert [tuple(f.shape[1:]) for f in feats] == [(48, 16, 24), (80, 8, 12), (160, 4, 6), (256, 2, 3)]
+
+
+def test_encoder_keys_are_timms():
+    keys = MobileNetV4().state_dict().keys()
+    for k in ("conv_stem.weight", "bn1.running_var", "blocks.0.0.conv_exp.weight", "blocks.0.0.bn2.weight",
+              "blocks.1.0.dw_start.conv.weight", "blocks.1.0.dw_mid.bn.bias", "blocks.2.6.pw_exp.conv.weight",
+              "blocks.3.10.pw_proj.bn.running_mean"):
+        assert k in keys, k
+    assert "blocks.2.5.dw_mid.conv.weight" not in keys  # a k0 block has no mid depthwise conv
+    assert not any(k.startswith("blocks.4") for k in keys)
+    assert len([k for k in keys if k.startswith("blocks.3.")]) > 0 and max(
+        int(k.split(".")[2]) for k in keys if k.startswith("blocks.3.")) == 10  # 11 blocks, r2 entries counted twice
+
+
+def test_decoder_and_out_proj_count(rresm):
+    decoder = count(rresm.feature) - count(rresm.feature.encoder)
+    assert abs(decoder - 2.70e6) < 0.005e6
+    assert rresm.feature.context_channels == 96
+
+
+def test_mamba_mixer_counts(rresm):
+    hg = rresm.aggregation.hourglass
+    assert count(hg.mca1.mamba.fwd.mixer) == 35_864
+    assert count(hg.mca2.mamba.fwd.mixer) == 119_576
+
+
+def test_hfdo_and_total(rresm):
+    assert count(rresm.hfdo) == 29_569  # + 1,024 fixed Haar taps = 30.6 k as the release counts them
+    assert abs(count(rresm) - 11.2e6) < 0.05e6
+
+
+def test_feature_shapes(rresm):
+    feats, ctx = rresm.feature(torch.rand(2, 3, 64, 128))
+    assert feats.shape == (2, 320, 16, 32) and ctx.shape == (2, 96, 16, 32)
+
+
+def test_mca_shapes_and_reweighting():
+    torch.manual_seed(0)
+    m = MCA(8, d_state=16, expand=2).eval()
+    x = torch.randn(2, 8, 6, 5, 7)
+    y = m(x)
+    assert y.shape == x.shape
+    normed = torch.nn.functional.instance_norm(x)
+    ratio = y / normed  # the product of three attention maps, each in (0, 1)
+    assert ((ratio > 0) & (ratio < 1)).all()
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_forward_shapes_train_and_eval(name):
+    torch.manual_seed(0)
+    model = RRESM(get_config(name))
+    left, right = torch.rand(1, 3, 64, 96), torch.rand(1, 3, 64, 96)
+    model.train()
+    preds = model(left, right)
+    assert all(p.shape == (1, 1, 64, 96) for p in preds)
+    model.eval()
+    with torch.no_grad():
+        out = model(left, right)
+    assert out.shape == (1, 1, 64, 96) and (out >= 0).all() and (out <= 192).all()
+
+
+def test_frozen_encoder_gets_no_gradient():
+    model = RRESM(get_config("rresm_small").with_(freeze_encoder=True)).train()
+    assert not any(p.requires_grad for p in model.feature.encoder.parameters())
+    assert not model.feature.encoder.training
+    assert len(model.parameter_groups(1e-3)) == 1
