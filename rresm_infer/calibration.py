@@ -1,0 +1,218 @@
+"""Stereo calibration files: the SCARED ``endoscope_calibration.yaml`` and the JSON the SCARED toolkit writes.
+
+Conventions (OpenCV ``stereoCalibrate``): K1/D1 left intrinsics and distortion, K2/D2 right, and R, T map
+left-camera coordinates to right-camera coordinates. T is in millimetres.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from .errors import CalibrationError
+
+# Spellings seen in the wild: K* in the SCARED toolkit, M* in the SCARED yaml and OpenCV's stereo_calib sample.
+_KEY_SPELLINGS: dict[str, tuple[str, ...]] = {
+    "K1": ("K1", "M1"),
+    "D1": ("D1",),
+    "K2": ("K2", "M2"),
+    "D2": ("D2",),
+    "R": ("R",),
+    "T": ("T",),
+}
+# A baseline this short is not an endoscope in millimetres; it is almost always a calibration saved in metres.
+_MIN_BASELINE_MM = 0.5
+_ROTATION_TOL = 1e-3
+
+
+@dataclass(frozen=True, eq=False)
+class StereoCalibration:
+    """Intrinsics, distortion and left->right pose of a stereo camera. Arrays are float64 and read-only."""
+
+    K1: np.ndarray
+    D1: np.ndarray
+    K2: np.ndarray
+    D2: np.ndarray
+    R: np.ndarray
+    T: np.ndarray
+    image_size: tuple[int, int] | None = None  # (width, height), as OpenCV takes it
+    source: str | None = field(default=None)
+
+    def __post_init__(self) -> None:
+        for name in ("K1", "D1", "K2", "D2", "R", "T"):
+            arr = np.array(getattr(self, name), dtype=np.float64)
+            if name in ("D1", "D2"):
+                arr = arr.reshape(1, -1)
+            elif name == "T":
+                arr = arr.reshape(3, 1) if arr.size == 3 else arr
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        if self.image_size is not None:
+            object.__setattr__(self, "image_size", (int(self.image_size[0]), int(self.image_size[1])))
+        _validate(self)
+
+    @property
+    def focal_px(self) -> float:
+        """Left focal length in pixels (fx of K1), before rectification."""
+        return float(self.K1[0, 0])
+
+    @property
+    def baseline_mm(self) -> float:
+        """Distance between the optical centres, |T|, in millimetres."""
+        return float(np.linalg.norm(self.T))
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "StereoCalibration":
+        """Read an OpenCV FileStorage YAML/XML or a JSON calibration (FileStorage JSON or plain nested lists)."""
+        path = Path(path)
+        if not path.is_file():
+            raise CalibrationError("calibration file not found", path)
+        if path.stat().st_size == 0:
+            raise CalibrationError("calibration file is empty", path)
+        values = _read_json(path) if path.suffix.lower() == ".json" else _read_filestorage(path)
+        return _from_values(values, path)
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    # Parsed directly rather than via FileStorage: the same code then reads OpenCV's {"type_id": "opencv-matrix"}
+    # objects and hand-written nested lists, and errors carry json's line/column.
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CalibrationError(f"not a readable JSON calibration ({e})", path) from None
+    if not isinstance(doc, dict):
+        raise CalibrationError("JSON calibration must be an object with keys K1 D1 K2 D2 R T", path)
+    return {k: _json_value(v, k, path) for k, v in doc.items()}
+
+
+def _json_value(value: Any, key: str, path: Path) -> Any:
+    if isinstance(value, dict) and value.get("type_id") in ("opencv-matrix", "opencv-nd-matrix"):
+        try:
+            shape = (int(value["rows"]), int(value["cols"])) if "rows" in value else tuple(map(int, value["sizes"]))
+            return np.asarray(value["data"], dtype=np.float64).reshape(shape)
+        except (KeyError, ValueError, TypeError) as e:
+            raise CalibrationError(f"malformed opencv-matrix {key!r} ({e})", path) from None
+    if isinstance(value, list):
+        try:
+            return np.asarray(value, dtype=np.float64)
+        except (ValueError, TypeError):
+            raise CalibrationError(f"{key!r} is not a numeric matrix", path) from None
+    return value
+
+
+def _read_filestorage(path: Path) -> dict[str, Any]:
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as e:  # a parse error surfaces as SystemError from the constructor
+        text = str(e.__cause__ or e).strip()
+        reason = text.splitlines()[-1] if text else "parse error"
+        raise CalibrationError(f"not a readable OpenCV calibration file ({reason})", path) from None
+    try:
+        if not fs.isOpened():
+            raise CalibrationError("not a readable OpenCV calibration file", path)
+        out: dict[str, Any] = {}
+        for key in fs.root().keys():
+            node = fs.getNode(key)
+            if node.isMap() or node.isSeq():
+                mat = node.mat()
+                if mat is None and node.isSeq():
+                    mat = np.array([node.at(i).real() for i in range(node.size())], dtype=np.float64)
+                out[key] = None if mat is None else np.asarray(mat, dtype=np.float64)
+            elif node.isReal() or node.isInt():
+                out[key] = node.real()
+            elif node.isString():
+                out[key] = node.string()
+        return out
+    finally:
+        fs.release()
+
+
+def _from_values(values: dict[str, Any], path: Path) -> StereoCalibration:
+    arrays: dict[str, np.ndarray] = {}
+    for name, spellings in _KEY_SPELLINGS.items():
+        found = next((values[k] for k in spellings if values.get(k) is not None), None)
+        if found is None:
+            raise CalibrationError(f"missing key {' or '.join(spellings)}", path)
+        if not isinstance(found, np.ndarray):
+            raise CalibrationError(f"{name} is not a matrix", path)
+        arrays[name] = found
+    _check_shapes(arrays, path)
+    size = _image_size(values, arrays["K1"], path)
+    return StereoCalibration(**arrays, image_size=size, source=str(path))
+
+
+def _check_shapes(a: dict[str, np.ndarray], path: Path) -> None:
+    for name in ("K1", "K2", "R"):
+        if a[name].shape != (3, 3):
+            raise CalibrationError(f"{name} must be 3x3, got shape {a[name].shape}", path)
+    for name in ("D1", "D2"):
+        if a[name].size not in (4, 5, 8, 12, 14):
+            raise CalibrationError(f"{name} must hold 4, 5, 8, 12 or 14 coefficients, got {a[name].size}", path)
+    if a["T"].size != 3:
+        raise CalibrationError(f"T must hold 3 values, got shape {a['T'].shape}", path)
+
+
+def _image_size(values: dict[str, Any], K1: np.ndarray, path: Path) -> tuple[int, int] | None:
+    """(width, height) from explicit width/height keys, or from a 2-vector ``image_size``.
+
+    A 2-vector is ambiguous: the SCARED toolkit writes (rows, cols), other tools (width, height). We take the
+    order that puts the left principal point nearer the image centre, which is right for any sane camera.
+    """
+    for wk, hk in (("image_width", "image_height"), ("width", "height")):
+        if values.get(wk) is not None and values.get(hk) is not None:
+            return _positive_size(float(values[wk]), float(values[hk]), path)
+    raw = values.get("image_size", values.get("imageSize"))
+    if raw is None:
+        return None
+    try:
+        v = np.asarray(raw, dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        raise CalibrationError("image_size is not numeric", path) from None
+    if v.size != 2:
+        raise CalibrationError(f"image_size must hold 2 values, got {v.size}", path)
+    cx, cy = K1[0, 2], K1[1, 2]
+    a, b = float(v[0]), float(v[1])
+    as_wh = abs(cx - a / 2) + abs(cy - b / 2)
+    as_hw = abs(cx - b / 2) + abs(cy - a / 2)
+    return _positive_size(a, b, path) if as_wh <= as_hw else _positive_size(b, a, path)
+
+
+def _positive_size(w: float, h: float, path: Path) -> tuple[int, int]:
+    if not (math.isfinite(w) and math.isfinite(h)) or w < 1 or h < 1 or w != int(w) or h != int(h):
+        raise CalibrationError(f"image size must be two positive integers, got {w} x {h}", path)
+    return int(w), int(h)
+
+
+def _validate(c: StereoCalibration) -> None:
+    where = c.source
+    for name in ("K1", "D1", "K2", "D2", "R", "T"):
+        if not np.all(np.isfinite(getattr(c, name))):
+            raise CalibrationError(f"{name} holds non-finite values", where)
+    for name in ("K1", "K2"):
+        K = getattr(c, name)
+        if K.shape != (3, 3):
+            raise CalibrationError(f"{name} must be 3x3, got shape {K.shape}", where)
+        if K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise CalibrationError(f"{name} focal lengths must be positive, got fx={K[0, 0]:g} fy={K[1, 1]:g}", where)
+        if not np.allclose(K[2], (0.0, 0.0, 1.0)):
+            raise CalibrationError(f"{name} last row must be 0 0 1", where)
+    R = c.R
+    if R.shape != (3, 3):
+        raise CalibrationError(f"R must be 3x3, got shape {R.shape}", where)
+    if np.abs(R @ R.T - np.eye(3)).max() > _ROTATION_TOL or abs(np.linalg.det(R) - 1.0) > _ROTATION_TOL:
+        raise CalibrationError("R is not a rotation matrix (must be orthonormal with determinant +1)", where)
+    if c.T.size != 3:
+        raise CalibrationError(f"T must hold 3 values, got shape {c.T.shape}", where)
+    baseline = float(np.linalg.norm(c.T))
+    if baseline == 0.0:
+        raise CalibrationError("baseline |T| is zero", where)
+    if baseline < _MIN_BASELINE_MM:
+        raise CalibrationError(
+            f"baseline |T| = {baseline:.4g} is implausibly short for millimetres; T looks like metres (multiply by 1000)",
+            where,
+        )

@@ -1,0 +1,66 @@
+"""Sizing images for the network: pad to the graph's multiple, and optional downscaling. Pure functions.
+
+Padding goes at the bottom and the right only, and replicates the edge pixels. Keeping the top-left corner fixed
+means pixel (x, y) of the padded input is pixel (x, y) of the original, so disparities need no shift; replicating
+(rather than zeros) avoids a hard artificial edge that the matcher would respond to.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+
+class Padding(NamedTuple):
+    bottom: int
+    right: int
+
+
+def padding_for(height: int, width: int, multiple: int) -> Padding:
+    if multiple < 1:
+        raise ValueError(f"multiple must be >= 1, got {multiple}")
+    return Padding(bottom=-height % multiple, right=-width % multiple)
+
+
+def pad_to_multiple(batch: np.ndarray, multiple: int) -> tuple[np.ndarray, Padding]:
+    """Edge-pad an N x C x H x W array at the bottom/right so H and W are multiples of ``multiple``."""
+    if batch.ndim != 4:
+        raise ValueError(f"expected an N x C x H x W array, got shape {batch.shape}")
+    pad = padding_for(batch.shape[2], batch.shape[3], multiple)
+    if pad == (0, 0):
+        return batch, pad
+    return np.pad(batch, ((0, 0), (0, 0), (0, pad.bottom), (0, pad.right)), mode="edge"), pad
+
+
+def unpad(batch: np.ndarray, pad: Padding) -> np.ndarray:
+    """Undo :func:`pad_to_multiple` on an N x C x H x W array."""
+    h, w = batch.shape[2], batch.shape[3]
+    return batch[:, :, : h - pad.bottom, : w - pad.right]
+
+
+def scaled_size(width: int, height: int, scale: float) -> tuple[int, int]:
+    """(width, height) after scaling by ``scale``, each at least 1 pixel."""
+    if not (0 < scale <= 1):
+        raise ValueError(f"scale must be in (0, 1], got {scale}")
+    return max(1, int(round(width * scale))), max(1, int(round(height * scale)))
+
+
+def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize an H x W (x C) image to (width, height); INTER_AREA because it is the alias-free way down."""
+    if (image.shape[1], image.shape[0]) == tuple(size):
+        return image
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+
+
+def resize_disparity(disparity: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize an H x W disparity map to (width, height), multiplying values by the width ratio.
+
+    Disparity is a horizontal distance in pixels, so it scales with the width. Bilinear, as stereo networks
+    themselves upsample their disparity.
+    """
+    h, w = disparity.shape
+    if (w, h) == tuple(size):
+        return disparity
+    out = cv2.resize(disparity.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
+    return out * np.float32(size[0] / w)

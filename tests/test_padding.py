@@ -1,0 +1,56 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rresm_infer.padding import (
+    Padding, pad_to_multiple, padding_for, resize_disparity, resize_image, scaled_size, unpad,
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(h=st.integers(1, 70), w=st.integers(1, 70), m=st.sampled_from([1, 4, 8, 32]))
+def test_pad_unpad_round_trip(h, w, m):
+    x = np.random.default_rng(h * 100 + w).random((1, 3, h, w)).astype(np.float32)
+    padded, pad = pad_to_multiple(x, m)
+    assert padded.shape[2] % m == 0 and padded.shape[3] % m == 0
+    assert padded.shape[2] - h < m and padded.shape[3] - w < m
+    np.testing.assert_array_equal(padded[:, :, :h, :w], x)  # top-left stays put
+    np.testing.assert_array_equal(unpad(padded, pad), x)
+
+
+def test_padding_replicates_the_edge():
+    x = np.arange(2 * 3, dtype=np.float32).reshape(1, 1, 2, 3)
+    padded, pad = pad_to_multiple(x, 4)
+    assert pad == Padding(bottom=2, right=1)
+    expected = np.array([[0, 1, 2, 2], [3, 4, 5, 5], [3, 4, 5, 5], [3, 4, 5, 5]], dtype=np.float32)
+    np.testing.assert_array_equal(padded[0, 0], expected)
+
+
+def test_padding_for_values():
+    assert padding_for(1024, 1280, 32) == Padding(0, 0)
+    assert padding_for(1025, 1279, 32) == Padding(31, 1)
+    with pytest.raises(ValueError):
+        padding_for(10, 10, 0)
+
+
+def test_scaled_size_and_resize():
+    assert scaled_size(1280, 1024, 0.5) == (640, 512)
+    assert scaled_size(3, 3, 0.1) == (1, 1)
+    with pytest.raises(ValueError):
+        scaled_size(10, 10, 1.5)
+    img = np.zeros((8, 8, 3), np.uint8)
+    img[:4] = 200
+    small = resize_image(img, (4, 4))
+    np.testing.assert_array_equal(small[:2], 200)  # INTER_AREA = block means
+    np.testing.assert_array_equal(small[2:], 0)
+
+
+def test_resize_disparity_multiplies_by_width_ratio():
+    d = np.full((4, 5), 7.0, dtype=np.float32)
+    up = resize_disparity(d, (10, 8))
+    assert up.shape == (8, 10)
+    np.testing.assert_allclose(up, 14.0)
+    # Only the width ratio counts: disparity is horizontal.
+    np.testing.assert_allclose(resize_disparity(d, (15, 4)), 21.0)
+    assert resize_disparity(d, (5, 4)) is d
