@@ -1,0 +1,169 @@
+import hashlib
+import json
+import threading
+
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto
+
+from rresm_infer import session as session_mod
+from rresm_infer.errors import InferenceError, ModelError, ProviderError
+from rresm_infer.session import StereoSession, resolve_providers, verify_against_card
+
+
+def batch(seed, h=16, w=24):
+    return np.random.default_rng(seed).random((1, 3, h, w), dtype=np.float32)
+
+
+def test_runs_the_known_function(model_factory):
+    s = StereoSession(model_factory(a=3.0, b=-2.0, c=0.5), providers="cpu")
+    left, right = batch(0), batch(1)
+    out = s.run(left, right)
+    assert out.shape == (1, 1, 16, 24) and out.dtype == np.float32
+    np.testing.assert_allclose(out[0, 0], 3.0 * left[0, 0] - 2.0 * right[0, 0] + 0.5, rtol=1e-6)
+    assert s.providers == ("CPUExecutionProvider",)
+    assert s.pad_multiple == 8 and s.max_disparity == 192
+    assert s.model_name == "toy" and s.metadata["training_data"] == "none"
+
+
+def test_auto_logs_the_providers(model_factory, caplog):
+    caplog.set_level("INFO", logger="rresm_infer.session")
+    s = StereoSession(model_factory(c=1.0), providers="auto")
+    assert "CPUExecutionProvider" in s.providers
+    assert any("CPUExecutionProvider" in r.getMessage() for r in caplog.records)
+
+
+def test_unpadded_input_is_refused_before_onnxruntime(model_factory):
+    s = StereoSession(model_factory(c=1.0))
+    with pytest.raises(InferenceError, match="multiples of 8"):
+        s.run(batch(0, 15, 24), batch(1, 15, 24))
+    with pytest.raises(InferenceError, match="float32"):
+        s.run(batch(0).astype(np.float64), batch(1))
+
+
+def test_warmup_runs(model_factory):
+    StereoSession(model_factory(c=1.0)).warmup(32, 40)
+
+
+@pytest.mark.parametrize(
+    "kwargs, fragment",
+    [
+        (dict(input_names=("l", "r")), "expected ['left', 'right']"),
+        (dict(output_name="disp"), "expected 'disparity'"),
+        (dict(output_rank=3), "rank 4"),
+        (dict(input_type=TensorProto.DOUBLE), "float32"),
+        (dict(metadata={"pad_multiple": None}), "pad_multiple is missing"),
+        (dict(metadata={"max_disparity": "lots"}), "max_disparity must be an integer"),
+        (dict(metadata={"pad_multiple": "0"}), "must be positive"),
+        (dict(metadata={"input_color_order": "BGR"}), "input_color_order"),
+    ],
+)
+def test_contract_violations(model_factory, kwargs, fragment):
+    path = model_factory(**kwargs)
+    with pytest.raises(ModelError) as e:
+        StereoSession(path)
+    assert fragment in str(e.value)
+    assert str(e.value).startswith(f"{path}: ") and "\n" not in str(e.value)
+
+
+def test_bad_files(tmp_path, model_factory):
+    good = model_factory(c=1.0).read_bytes()
+    cases = {
+        "missing.onnx": None,
+        "empty.onnx": b"",
+        "truncated.onnx": good[: len(good) // 2],
+        "text.onnx": b"this is not an onnx model at all, just some text\n" * 4,
+    }
+    for name, data in cases.items():
+        p = tmp_path / name
+        if data is not None:
+            p.write_bytes(data)
+        with pytest.raises(ModelError) as e:
+            StereoSession(p)
+        assert str(e.value).startswith(f"{p}: ") and "\n" not in str(e.value), name
+
+
+def test_explicit_cuda_without_cuda_is_a_provider_error(model_factory):
+    import onnxruntime as ort
+
+    if "CUDAExecutionProvider" in ort.get_available_providers():
+        pytest.skip("this onnxruntime has CUDA")
+    with pytest.raises(ProviderError, match="CUDAExecutionProvider is not available"):
+        StereoSession(model_factory(c=1.0), providers="cuda")
+    with pytest.raises(ProviderError, match="unknown provider"):
+        resolve_providers("gpu")
+
+
+def test_fallback_after_creation_is_a_provider_error(model_factory, monkeypatch):
+    """onnxruntime may accept CUDA and still build the session on CPU (missing libcudnn): that must not pass."""
+    import onnxruntime as ort
+
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
+    real = ort.InferenceSession
+    monkeypatch.setattr(session_mod.ort, "InferenceSession",
+                        lambda path, sess_options=None, providers=None: real(path, sess_options=sess_options,
+                                                                             providers=["CPUExecutionProvider"]))
+    with pytest.raises(ProviderError, match="fell back to CPUExecutionProvider"):
+        StereoSession(model_factory(c=1.0), providers="cuda")
+
+
+def test_resolve_providers_lists():
+    assert resolve_providers("cpu") == (["CPUExecutionProvider"], "CPUExecutionProvider")
+    assert resolve_providers(["cpu"])[0] == ["CPUExecutionProvider"]
+    auto, required = resolve_providers("auto")
+    assert required is None and auto[-1] == "CPUExecutionProvider"
+
+
+def test_concurrent_runs_match_serial(model_factory):
+    s = StereoSession(model_factory(a=2.0, b=1.0), intra_op_threads=1)
+    inputs = [(batch(i), batch(100 + i)) for i in range(16)]
+    serial = [s.run(l, r) for l, r in inputs]
+    results = [None] * len(inputs)
+
+    def work(i):
+        results[i] = s.run(*inputs[i])
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(inputs))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for a, b in zip(serial, results):
+        np.testing.assert_array_equal(a, b)
+
+
+def write_card(folder, onnx_path, sha=None, size=None):
+    data = onnx_path.read_bytes()
+    card = {"files": {onnx_path.name: {"sha256": sha or hashlib.sha256(data).hexdigest(),
+                                       "bytes": len(data) if size is None else size}}}
+    (folder / "rresm_default.json").write_text(json.dumps(card))
+
+
+def test_default_model_missing_and_checksum(tmp_path, model_factory, monkeypatch):
+    monkeypatch.setattr(session_mod, "models_folder", lambda: tmp_path)
+    with pytest.raises(ModelError, match="no default model is installed"):
+        session_mod.default_model_path()
+    onnx_path = tmp_path / "rresm_default.onnx"
+    onnx_path.write_bytes(model_factory(c=1.0).read_bytes())
+    with pytest.raises(ModelError, match="model card is missing"):
+        session_mod.default_model_path()
+    write_card(tmp_path, onnx_path)
+    assert session_mod.default_model_path() == onnx_path
+    write_card(tmp_path, onnx_path, sha="0" * 64)
+    with pytest.raises(ModelError, match="does not match the model card"):
+        session_mod.default_model_path()
+    write_card(tmp_path, onnx_path, size=12)
+    with pytest.raises(ModelError, match="its card says 12"):
+        verify_against_card(onnx_path, tmp_path / "rresm_default.json")
+
+
+def test_models_folder_falls_back_to_repo():
+    from pathlib import Path
+
+    assert session_mod.models_folder().resolve() == (Path(__file__).parents[1] / "models").resolve()
+
+
+def test_toy_model_is_valid_onnx(model_factory):
+    m = onnx.load(str(model_factory(c=1.0)))
+    assert {p.key for p in m.metadata_props} >= {"pad_multiple", "max_disparity", "input_color_order"}
