@@ -1,0 +1,91 @@
+"""Stereo video: two files (left, right), or one file with both views stacked in each frame.
+
+SCARED's ``rgb.mp4`` stacks them vertically, left on top. Frames come out as OpenCV decodes them (BGR uint8).
+"""
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import ImageError
+
+STACKINGS = ("vertical", "horizontal")
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".wmv")
+
+
+def is_video(path: str | Path) -> bool:
+    return Path(path).suffix.lower() in VIDEO_SUFFIXES
+
+
+@contextmanager
+def _open(path: Path) -> Iterator[cv2.VideoCapture]:
+    if not path.is_file():
+        raise ImageError("video file not found", path)
+    cap = cv2.VideoCapture(str(path))
+    try:
+        if not cap.isOpened():
+            raise ImageError("not a readable video", path)
+        yield cap
+    finally:
+        cap.release()
+
+
+def split_stacked(frame: np.ndarray, stacked: str) -> tuple[np.ndarray, np.ndarray]:
+    """One frame holding both views -> (left, right); vertical = left on top, horizontal = left on the left."""
+    h, w = frame.shape[:2]
+    if stacked == "vertical":
+        if h % 2:
+            raise ImageError(f"a vertically stacked frame needs an even height, got {h}")
+        return frame[: h // 2], frame[h // 2 :]
+    if stacked == "horizontal":
+        if w % 2:
+            raise ImageError(f"a side-by-side frame needs an even width, got {w}")
+        return frame[:, : w // 2], frame[:, w // 2 :]
+    raise ValueError(f"stacked must be one of {STACKINGS}, got {stacked!r}")
+
+
+def iter_stereo_video(
+    left: str | Path, right: str | Path | None = None, stacked: str | None = None
+) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """Yield (frame index, left, right). Give ``right`` for two files, or ``stacked`` for one file.
+
+    With two files of different lengths, the common frames are yielded and then ImageError is raised: a
+    silently dropped tail would hide a sync problem.
+    """
+    left = Path(left)
+    if (right is None) == (stacked is None):
+        raise ValueError("give either a right video or stacked='vertical'|'horizontal'")
+    if stacked is not None:
+        if stacked not in STACKINGS:
+            raise ValueError(f"stacked must be one of {STACKINGS}, got {stacked!r}")
+        with _open(left) as cap:
+            index = 0
+            while True:
+                ok, frame = cap.read()
+                if not ok:
+                    break
+                l, r = split_stacked(frame, stacked)
+                yield index, np.ascontiguousarray(l), np.ascontiguousarray(r)
+                index += 1
+        if index == 0:
+            raise ImageError("video has no frames", left)
+        return
+    right = Path(right)  # type: ignore[arg-type]
+    with _open(left) as cap_l, _open(right) as cap_r:
+        index = 0
+        while True:
+            ok_l, frame_l = cap_l.read()
+            ok_r, frame_r = cap_r.read()
+            if not ok_l or not ok_r:
+                break
+            yield index, frame_l, frame_r
+            index += 1
+        if ok_l != ok_r:
+            longer = left if ok_l else right
+            raise ImageError(f"the two videos differ in length; the other one ended after {index} frames", longer)
+    if index == 0:
+        raise ImageError("video has no frames", left)
