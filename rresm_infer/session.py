@@ -5,8 +5,11 @@ Contract: inputs ``left`` and ``right`` float32 [N, 3, H, W] RGB in [0, 1], outp
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 from collections.abc import Sequence
+from importlib.resources import files
 from pathlib import Path
 from types import MappingProxyType
 from typing import Mapping
@@ -175,8 +178,6 @@ DEFAULT_MODEL_CARD = "rresm_default.json"
 def models_folder() -> Path:
     """Where the shipped model lives: the ``rresm_infer.models`` package when installed, else ``<repo>/models``."""
     try:
-        from importlib.resources import files
-
         folder = Path(str(files("rresm_infer.models")))
         if folder.is_dir():
             return folder
@@ -190,16 +191,13 @@ def default_model_path() -> Path:
     folder = models_folder()
     onnx_path, card_path = folder / DEFAULT_MODEL_FILE, folder / DEFAULT_MODEL_CARD
     if not onnx_path.is_file():
-        raise ModelError(f"no default model is installed (expected {DEFAULT_MODEL_FILE}); pass model=PATH", folder)
+        raise ModelError(f"no default model is installed (expected {DEFAULT_MODEL_FILE}); give a model path (--model)", folder)
     verify_against_card(onnx_path, card_path)
     return onnx_path
 
 
 def verify_against_card(onnx_path: Path, card_path: Path) -> None:
     """Raise ModelError unless ``onnx_path`` has the sha256 (and size) that the model card records for it."""
-    import hashlib
-    import json
-
     try:
         card = json.loads(card_path.read_text(encoding="utf-8"))
         entry = card["files"][onnx_path.name]

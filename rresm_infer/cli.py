@@ -1,0 +1,147 @@
+"""``rresm-infer LEFT RIGHT --calib cam.yaml``: depth maps for a stereo pair, two folders of pairs, or a video.
+
+Every SDK error and usage error ends the run with one line on stderr, ``rresm-infer: error: <message>``, and exit
+status 2; files are written whole or not at all.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import click
+import numpy as np
+
+from .errors import ImageError, RRESMError
+from .formats import IMAGE_SUFFIXES
+
+PROG = "rresm-infer"
+EXIT_ERROR = 2
+
+Pair = tuple[str, "np.ndarray | Path", "np.ndarray | Path", str, str]  # stem, left, right, left name, right name
+
+
+class _OneLineErrors(click.Command):
+    """Turns usage errors and SDK errors into the one-line message and exit status 2, never a traceback."""
+
+    def main(self, *args, **kwargs):  # type: ignore[override]
+        kwargs["standalone_mode"] = False
+        try:
+            rc = super().main(*args, **kwargs)
+        except click.exceptions.Abort:
+            click.echo(f"{PROG}: error: aborted", err=True)
+            sys.exit(130)
+        except click.ClickException as e:
+            _fail(e.format_message())
+        except RRESMError as e:
+            _fail(str(e))
+        except OSError as e:
+            _fail(f"{e.filename}: {e.strerror}" if e.filename else str(e))
+        sys.exit(rc if isinstance(rc, int) else 0)
+
+
+def _fail(message: str) -> None:
+    click.echo(f"{PROG}: error: {' '.join(message.split())}", err=True)
+    sys.exit(EXIT_ERROR)
+
+
+def _images_in(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def collect_pairs(left: Path, right: Path | None, stacked: str | None) -> tuple[int | None, Iterator[Pair]]:
+    """(number of pairs if known, iterator of pairs) for the accepted input forms."""
+    from .stream import is_video, iter_stereo_video
+
+    if stacked is not None:
+        if right is not None:
+            raise click.UsageError("with --stacked give one video (LEFT) and no RIGHT")
+        return None, _video_pairs(iter_stereo_video(left, stacked=stacked), left)
+    if right is None:
+        raise click.UsageError("missing argument RIGHT (or use --stacked vertical|horizontal with one video)")
+    if left.is_dir() != right.is_dir():
+        raise click.UsageError("LEFT and RIGHT must both be image files, both folders, or both videos")
+    if left.is_dir():
+        lefts, rights = _images_in(left), _images_in(right)
+        if not lefts:
+            raise ImageError("no images in folder", left)
+        if len(lefts) != len(rights):
+            raise ImageError(f"{len(lefts)} images in {left} but {len(rights)} in this folder", right)
+        stems = [p.stem for p in lefts]
+        if len(set(stems)) != len(stems):
+            raise ImageError("two left images share a stem; outputs would overwrite each other", left)
+        return len(lefts), iter((l.stem, l, r, str(l), str(r)) for l, r in zip(lefts, rights))
+    if is_video(left) and is_video(right):
+        return None, _video_pairs(iter_stereo_video(left, right), left)
+    return 1, iter([(left.stem, left, right, str(left), str(right))])
+
+
+def _video_pairs(frames, video: Path) -> Iterator[Pair]:
+    for index, l, r in frames:
+        name = f"{video}#{index}"
+        yield f"{video.stem}_{index:06d}", l, r, name, name
+
+
+@click.command(cls=_OneLineErrors, context_settings={"help_option_names": ["-h", "--help"]})
+@click.argument("left", type=click.Path(path_type=Path))
+@click.argument("right", type=click.Path(path_type=Path), required=False)
+@click.option("--calib", type=click.Path(path_type=Path), help="Stereo calibration (SCARED yaml or JSON). "
+              "Without it the inputs must already be rectified.")
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=Path("rresm_out"), show_default=True,
+              help="Output folder.")
+@click.option("--model", type=click.Path(path_type=Path), help="ONNX model (default: the installed one).")
+@click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto", show_default=True)
+@click.option("--alpha", type=float, default=-1.0, show_default=True, help="stereoRectify alpha (-1, or 0..1).")
+@click.option("--scale", type=click.FloatRange(0, 1, min_open=True), default=1.0, show_default=True,
+              help="Run the network at this fraction of the resolution.")
+@click.option("--focal-px", type=float, help="Focal length (px) of already-rectified inputs, for depth without --calib.")
+@click.option("--baseline-mm", type=float, help="Baseline (mm) of already-rectified inputs, with --focal-px.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON summary on stdout (no progress bar).")
+@click.option("--save-rectified", is_flag=True, help="Also write the rectified pair.")
+@click.option("--ply", is_flag=True, help="Also write a coloured point cloud (.ply, mm).")
+@click.option("--stacked", type=click.Choice(["vertical", "horizontal"]),
+              help="LEFT is one video with both views per frame (vertical: left on top, as SCARED rgb.mp4).")
+def main(left, right, calib, output, model, provider, alpha, scale, focal_px, baseline_mm, as_json,
+         save_rectified, ply, stacked) -> None:
+    """Depth in millimetres from a stereo endoscope pair: LEFT RIGHT images, folders of images, or videos."""
+    from tqdm import tqdm
+
+    from .estimator import DepthEstimator
+    from .writers import summary, write_outputs
+
+    if (focal_px is None) != (baseline_mm is None):
+        raise click.UsageError("give both --focal-px and --baseline-mm, or neither")
+    if calib is not None and focal_px is not None:
+        raise click.UsageError("--focal-px/--baseline-mm are for rectified inputs; they conflict with --calib")
+    total, pairs = collect_pairs(left, right, stacked)
+    estimator = DepthEstimator(
+        model=model, calibration=calib, providers=provider, alpha=alpha, scale=scale,
+        focal_px=focal_px, baseline_mm=baseline_mm,
+    )
+    report = []
+    progress = tqdm(pairs, total=total, unit="pair", file=sys.stderr, disable=as_json or total == 1)
+    for stem, l, r, l_name, r_name in progress:
+        result = estimator.predict(l, r)
+        written = write_outputs(result, output, stem, save_rectified=save_rectified, ply=ply)
+        entry = {"left": l_name, "right": r_name, "files": [str(p) for p in written], **summary(result)}
+        report.append(entry)
+        if not as_json:
+            for w in result.warnings:
+                progress.write(f"{PROG}: warning: {stem}: {w}", file=sys.stderr)
+            stats = entry["depth_mm"]
+            depth_text = (f"median depth {stats['median']:.1f} mm, {stats['valid_fraction']:.0%} valid"
+                          if stats["median"] is not None else "no depth")
+            progress.write(f"{stem}: {depth_text}; {len(written)} files in {output}", file=sys.stdout)
+    if as_json:
+        doc = {
+            "output": str(output),
+            "model": str(estimator.model_path),
+            "providers": list(estimator.providers),
+            "pairs": report,
+        }
+        click.echo(json.dumps(doc, indent=2, allow_nan=False))
+
+
+if __name__ == "__main__":
+    main()
