@@ -1,0 +1,180 @@
+"""The synthetic generator: exact geometry (checked by warping and by independent re-derivations), determinism,
+and the folder layout its command writes."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from export import synthetic
+from export.synthetic import render_pair
+from rresm_infer.formats import list_folder_pairs, read_uint16_png
+
+SIZE = (96, 128)
+# Seeds picked to cover the scene kinds: plain tissue, a front flap with a soft border, one and two instruments.
+SEEDS = range(8)
+
+
+def _pairs(clean: bool, focal: float = 517.5):
+    return [render_pair(s, *SIZE, focal_px=focal, clean=clean) for s in SEEDS]
+
+
+@pytest.fixture(scope="module")
+def clean_pairs():
+    return _pairs(clean=True) + [render_pair(s, *SIZE, focal_px=1035.0, clean=True) for s in (20, 21)]
+
+
+def _sample_rows(image: np.ndarray, xs: np.ndarray) -> np.ndarray:
+    """image sampled at column xs (HxW floats) of each row, bilinear."""
+    h = xs.shape[0]
+    ys = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], xs.shape)
+    return cv2.remap(image.astype(np.float32), xs.astype(np.float32), np.ascontiguousarray(ys), cv2.INTER_LINEAR)
+
+
+def _away_from_edges(disparity: np.ndarray, radius: int = 7) -> np.ndarray:
+    """Pixels farther than ``radius`` from any disparity jump (and from the soft flap borders that sit on them)."""
+    jump = np.zeros(disparity.shape, bool)
+    jump[:, 1:] |= np.abs(np.diff(disparity, axis=1)) > 0.5
+    jump[1:, :] |= np.abs(np.diff(disparity, axis=0)) > 0.5
+    near = cv2.dilate(jump.astype(np.uint8), np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)).astype(bool)
+    return ~near
+
+
+def _clear_in_both_views(p, radius: int = 7) -> np.ndarray:
+    """Non-occluded left pixels away from disparity jumps in the left view and, at their match, in the right view:
+    a soft flap border blends with whatever is behind it, which differs between the views."""
+    w = p.disparity_left.shape[1]
+    col = np.clip(np.rint(np.arange(w)[None, :] - p.disparity_left).astype(int), 0, w - 1)
+    right_clear = _away_from_edges(p.disparity_right, radius)[np.arange(col.shape[0])[:, None], col]
+    return _away_from_edges(p.disparity_left, radius) & right_clear
+
+
+def test_scene_kinds_are_covered(clean_pairs):
+    jumps = [not _away_from_edges(p.disparity_left).all() for p in clean_pairs]
+    assert any(jumps) and not all(jumps)
+
+
+def test_types_and_ranges(clean_pairs):
+    for p in clean_pairs:
+        h, w = SIZE
+        assert p.left.shape == p.right.shape == (h, w, 3) and p.left.dtype == np.uint8
+        for m in (p.disparity_left, p.disparity_right, p.depth_left):
+            assert m.shape == (h, w) and m.dtype == np.float32 and np.isfinite(m).all()
+        assert p.occlusion_left.dtype == bool
+        fb = p.focal_px * p.baseline_mm
+        np.testing.assert_allclose(p.depth_left * p.disparity_left, fb, rtol=1e-5)
+        # Everything lies within the configured depth range: tissue clipped to it, instruments kept beyond it.
+        assert p.depth_left.min() >= synthetic.DEPTH_RANGE_MM[0] * (1 - 1e-6)
+        assert p.depth_left.max() <= synthetic.DEPTH_RANGE_MM[1] * (1 + 1e-6)
+
+
+def test_right_view_warped_by_left_disparity_matches_left(clean_pairs):
+    for p in clean_pairs:
+        xs = np.arange(SIZE[1])[None, :] - p.disparity_left
+        warped = _sample_rows(p.right, xs)
+        ok = ~p.occlusion_left & _clear_in_both_views(p)
+        err = np.abs(warped - p.left.astype(np.float32)).max(axis=-1)[ok]
+        assert ok.mean() > 0.2
+        # Left and right are two samplings of the same texture: only interpolation separates them.
+        assert err.mean() < 1.5 and np.percentile(err, 99) < 10.0
+
+
+def test_disparities_are_left_right_consistent(clean_pairs):
+    for p in clean_pairs:
+        xs = np.arange(SIZE[1])[None, :] - p.disparity_left
+        back = _sample_rows(p.disparity_right, xs)
+        ok = ~p.occlusion_left & _clear_in_both_views(p, radius=2)
+        assert np.abs(back - p.disparity_left)[ok].max() < 0.05
+
+
+def test_occlusion_matches_a_forward_warp_z_buffer(clean_pairs):
+    """Reference: splat every left pixel into the right image with a z-buffer, seeded with the right view's own
+    disparity (surfaces the left camera does not see at all can hide left pixels too); a left pixel is visible where
+    its splat wins the right pixel it lands on. Agreement is required away from the disparity jumps."""
+    for p in clean_pairs:
+        h, w = SIZE
+        d = p.disparity_left.astype(np.float64)
+        xr = np.arange(w)[None, :] - d
+        col = np.rint(xr).astype(int)
+        inside = (col >= 0) & (col < w)
+        rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
+        best = p.disparity_right.astype(np.float64)
+        np.maximum.at(best, (rows[inside], col[inside]), d[inside])  # nearest surface = largest disparity
+        visible = np.zeros((h, w), bool)
+        # Tolerance: a receding surface packs neighbours with up to MAX_DISPARITY_STEP px apart onto one pixel.
+        visible[inside] = d[inside] >= best[rows[inside], col[inside]] - 1.0
+        ok = _clear_in_both_views(p, radius=3) & (xr > 1.0) & (xr < w - 2.0)
+        assert (visible[ok] == ~p.occlusion_left[ok]).mean() > 0.995
+        assert p.occlusion_left[xr < 0].all()
+
+
+def test_shaft_hits_lie_on_the_surface_and_rays_before_them_miss():
+    shaft = synthetic._Shaft(tip=np.array([1.0, -2.0, 40.0]), axis=np.array([0.6, 0.0, -0.8]), radius=4.0,
+                             metal_length=10.0, metal=np.ones(3), plastic=np.ones(3), shininess=10.0,
+                             far_depth=50.0)
+    u, v = np.meshgrid(np.linspace(-0.3, 0.5, 81), np.linspace(-0.3, 0.2, 51))
+
+    def distance_to_shaft(points: np.ndarray) -> np.ndarray:
+        rel = points - shaft.tip
+        t = np.maximum(rel @ shaft.axis, 0.0)
+        return np.linalg.norm(rel - t[..., None] * shaft.axis, axis=-1)
+
+    for cam_x in (0.0, 4.1):
+        s, _, normal = synthetic._shaft_hit(shaft, cam_x, u, v)
+        hit = np.isfinite(s)
+        assert 0.1 < hit.mean() < 0.9
+        rays = np.stack([u, v, np.ones_like(u)], axis=-1)
+        origin = np.array([cam_x, 0.0, 0.0])
+        points = origin + s[hit][:, None] * rays[hit]
+        np.testing.assert_allclose(distance_to_shaft(points), shaft.radius, atol=1e-9)
+        before = origin + (s[hit] - 1e-3)[:, None] * rays[hit]
+        assert (distance_to_shaft(before) > shaft.radius).all()
+        np.testing.assert_allclose(np.linalg.norm(normal[hit], axis=-1), 1.0, atol=1e-9)
+        # A miss: every sampled point of the ray stays outside.
+        steps = np.linspace(0.1, 120.0, 600)
+        miss_points = origin + steps[:, None, None] * rays[~hit][None]
+        assert (distance_to_shaft(miss_points) > shaft.radius - 1e-9).all()
+
+
+def test_interp_rows_matches_per_row_numpy():
+    rng = np.random.default_rng(3)
+    knots = np.cumsum(rng.uniform(0.1, 2.0, (5, 40)), axis=1)
+    values = rng.normal(size=(5, 40))
+    queries = rng.uniform(knots[:, :1], knots[:, -1:], (5, 30))
+    expected = np.stack([np.interp(q, k, v) for q, k, v in zip(queries, knots, values)])
+    np.testing.assert_allclose(synthetic._interp_rows(knots, values, queries), expected, atol=1e-9)
+
+
+def test_same_seed_same_arrays_other_seed_other_arrays():
+    a, b, c = render_pair(5, 64, 80), render_pair(5, 64, 80), render_pair(6, 64, 80)
+    for field in ("left", "right", "disparity_left", "disparity_right", "occlusion_left", "depth_left"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+    assert not np.array_equal(a.left, c.left)
+
+
+def test_noisy_render_is_the_clean_scene_plus_photometric_effects():
+    noisy, clean = render_pair(2, *SIZE), render_pair(2, *SIZE, clean=True)
+    np.testing.assert_array_equal(noisy.disparity_left, clean.disparity_left)
+    np.testing.assert_array_equal(noisy.occlusion_left, clean.occlusion_left)
+    assert not np.array_equal(noisy.left, clean.left)
+
+
+def test_command_writes_the_plain_layout(tmp_path):
+    out = tmp_path / "set"
+    preview = tmp_path / "preview.png"
+    synthetic.main(["--out", str(out), "--count", "2", "--seed", "7", "--height", "48", "--width", "64",
+                    "--focal", "400", "--preview", str(preview)])
+    pairs = list_folder_pairs(out)
+    assert [p[0].stem for p in pairs] == ["000007", "000008"]
+    ref = render_pair(8, 48, 64, focal_px=400.0)
+    left_path, right_path, disp_path = pairs[1]
+    np.testing.assert_array_equal(cv2.cvtColor(cv2.imread(str(left_path)), cv2.COLOR_BGR2RGB), ref.left)
+    np.testing.assert_array_equal(cv2.cvtColor(cv2.imread(str(right_path)), cv2.COLOR_BGR2RGB), ref.right)
+    np.testing.assert_allclose(read_uint16_png(disp_path), ref.disparity_left, atol=0.5 / 256)
+    np.testing.assert_allclose(read_uint16_png(out / "disparity_right" / "000008.png"), ref.disparity_right,
+                               atol=0.5 / 256)
+    occ = cv2.imread(str(out / "occlusion" / "000008.png"), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(occ == 255, ref.occlusion_left)
+    assert set(np.unique(occ)) <= {0, 255}
+    strip = cv2.imread(str(preview))
+    assert strip.shape == (48, 3 * 64, 3)
