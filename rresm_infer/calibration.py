@@ -5,9 +5,9 @@ left-camera coordinates to right-camera coordinates. T is in millimetres.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +30,7 @@ _MIN_BASELINE_MM = 0.5
 _ROTATION_TOL = 1e-3
 
 
-@dataclass(frozen=True, eq=False)
+@dataclasses.dataclass(frozen=True, eq=False)
 class StereoCalibration:
     """Intrinsics, distortion and left->right pose of a stereo camera. Arrays are float64 and read-only."""
 
@@ -41,7 +41,7 @@ class StereoCalibration:
     R: np.ndarray
     T: np.ndarray
     image_size: tuple[int, int] | None = None  # (width, height), as OpenCV takes it
-    source: str | None = field(default=None)
+    source: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("K1", "D1", "K2", "D2", "R", "T"):
@@ -141,20 +141,9 @@ def _from_values(values: dict[str, Any], path: Path) -> StereoCalibration:
         if not isinstance(found, np.ndarray):
             raise CalibrationError(f"{name} is not a matrix", path)
         arrays[name] = found
-    _check_shapes(arrays, path)
-    size = _image_size(values, arrays["K1"], path)
-    return StereoCalibration(**arrays, image_size=size, source=str(path))
-
-
-def _check_shapes(a: dict[str, np.ndarray], path: Path) -> None:
-    for name in ("K1", "K2", "R"):
-        if a[name].shape != (3, 3):
-            raise CalibrationError(f"{name} must be 3x3, got shape {a[name].shape}", path)
-    for name in ("D1", "D2"):
-        if a[name].size not in (4, 5, 8, 12, 14):
-            raise CalibrationError(f"{name} must hold 4, 5, 8, 12 or 14 coefficients, got {a[name].size}", path)
-    if a["T"].size != 3:
-        raise CalibrationError(f"T must hold 3 values, got shape {a['T'].shape}", path)
+    calibration = StereoCalibration(**arrays, source=str(path))
+    size = _image_size(values, calibration.K1, path)
+    return calibration if size is None else dataclasses.replace(calibration, image_size=size)
 
 
 def _image_size(values: dict[str, Any], K1: np.ndarray, path: Path) -> tuple[int, int] | None:
@@ -193,6 +182,10 @@ def _validate(c: StereoCalibration) -> None:
     for name in ("K1", "D1", "K2", "D2", "R", "T"):
         if not np.all(np.isfinite(getattr(c, name))):
             raise CalibrationError(f"{name} holds non-finite values", where)
+    for name in ("D1", "D2"):
+        n = getattr(c, name).size
+        if n not in (4, 5, 8, 12, 14):
+            raise CalibrationError(f"{name} must hold 4, 5, 8, 12 or 14 coefficients, got {n}", where)
     for name in ("K1", "K2"):
         K = getattr(c, name)
         if K.shape != (3, 3):

@@ -46,7 +46,8 @@ def _read_file(path: Path) -> np.ndarray:
     if not data:
         raise ImageError("image file is empty", path)
     # OpenCV decodes a truncated JPEG into a half-grey image with only a warning on stderr; check the end marker.
-    if data[:3] == b"\xff\xd8\xff" and _JPEG_END not in data[-64:]:
+    # Some cameras append a little metadata after it, hence a window rather than the last two bytes.
+    if data[:3] == b"\xff\xd8\xff" and _JPEG_END not in data[-1024:]:
         raise ImageError("JPEG file is truncated (no end-of-image marker)", path)
     if data[:8] == b"\x89PNG\r\n\x1a\n" and _PNG_END not in data[-32:]:
         raise ImageError("PNG file is truncated (no IEND chunk)", path)

@@ -139,3 +139,45 @@ def test_eight_threads_match_single_thread(red_model, toy_calibration):
         np.testing.assert_array_equal(a.disparity, b.disparity)
         np.testing.assert_array_equal(a.depth, b.depth)
         np.testing.assert_array_equal(a.rectified_left, b.rectified_left)
+
+
+def test_scared_pipeline_with_constant_disparity(shared_data, model_factory):
+    """Real calibration, real frames: d = 42.886 px everywhere must give Z = f*B/d = 4288.6/42.886 = 100 mm."""
+    root = shared_data / "scared_d1k1_raw_rectified"
+    fb = 1035.033325 * 4.143459  # P1 f and baseline, README values
+    est = DepthEstimator(model_factory(c=21.443), root / "endoscope_calibration_RECONSTRUCTED.yaml", scale=0.5)
+    r = est.predict(root / "raw" / "Left_Image.png", root / "raw" / "Right_Image.png")
+    assert r.disparity.shape == (1024, 1280)
+    np.testing.assert_allclose(r.disparity, 42.886, rtol=1e-6)  # 21.443 network px x width ratio 2
+    np.testing.assert_allclose(r.depth[r.valid], fb / 42.886, rtol=1e-5)
+    assert 0.9 < r.valid.mean() < 0.97  # the alpha=-1 border and the first 43 columns are invalid
+    assert r.warnings == ()
+
+
+def test_depth_original_reproduces_scared_ground_truth(shared_data):
+    """SCARED GT depth (original left grid) -> points -> rectified depth by forward projection, computed here
+    independently; depth_original() must map it back onto the GT."""
+    from rresm_infer.calibration import StereoCalibration
+    from rresm_infer.formats import read_uint16_png
+
+    root = shared_data / "scared_d5k1_toolkit_depth"
+    calib = StereoCalibration.from_file(root / "endoscope_calibration_RECONSTRUCTED.yaml")
+    gt = read_uint16_png(root / "left_depthmap_51.png").astype(np.float64)
+    rect = StereoRectifier(calib, (1280, 1024))
+    v, u = np.nonzero(np.isfinite(gt))
+    norm = cv2.undistortPoints(np.stack([u, v], 1).astype(np.float64).reshape(-1, 1, 2), calib.K1, calib.D1)
+    z = gt[v, u]
+    xyz = np.column_stack([norm[:, 0, 0] * z, norm[:, 0, 1] * z, z]) @ rect.R1.T
+    f, cx, cy = rect.P1[0, 0], rect.P1[0, 2], rect.P1[1, 2]
+    xr = np.rint(f * xyz[:, 0] / xyz[:, 2] + cx).astype(int)
+    yr = np.rint(f * xyz[:, 1] / xyz[:, 2] + cy).astype(int)
+    inside = (xr >= 0) & (xr < 1280) & (yr >= 0) & (yr < 1024)
+    rect_depth = np.full((1024, 1280), np.inf)
+    np.minimum.at(rect_depth, (yr[inside], xr[inside]), xyz[inside, 2])  # z-buffer: nearest surface wins
+    rect_depth[np.isinf(rect_depth)] = np.nan
+    back = rect.depth_to_original(rect_depth.astype(np.float32))
+    both = np.isfinite(back) & np.isfinite(gt)
+    assert both.mean() > 0.4  # GT covers 55 % of the image
+    err = np.abs(back[both] - gt[both])
+    # Exact up to float32 and nearest-pixel rounding; skipping the R1 rotation of Z would give ~0.15 mm.
+    assert np.median(err) < 0.005 and np.percentile(err, 90) < 0.01
