@@ -206,6 +206,7 @@ def _validate(c: StereoCalibration) -> None:
         raise CalibrationError("baseline |T| is zero", where)
     if baseline < _MIN_BASELINE_MM:
         raise CalibrationError(
-            f"baseline |T| = {baseline:.4g} is implausibly short for millimetres; T looks like metres (multiply by 1000)",
+            f"baseline |T| = {baseline:.4g} is implausibly short for millimetres; "
+            "T looks like metres (multiply by 1000)",
             where,
         )

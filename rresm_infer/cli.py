@@ -95,7 +95,8 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
 @click.option("--alpha", type=float, default=-1.0, show_default=True, help="stereoRectify alpha (-1, or 0..1).")
 @click.option("--scale", type=click.FloatRange(0, 1, min_open=True), default=1.0, show_default=True,
               help="Run the network at this fraction of the resolution.")
-@click.option("--focal-px", type=float, help="Focal length (px) of already-rectified inputs, for depth without --calib.")
+@click.option("--focal-px", type=float,
+              help="Focal length (px) of already-rectified inputs, for depth without --calib.")
 @click.option("--baseline-mm", type=float, help="Baseline (mm) of already-rectified inputs, with --focal-px.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary on stdout (no progress bar).")
 @click.option("--save-rectified", is_flag=True, help="Also write the rectified pair.")

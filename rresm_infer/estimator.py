@@ -140,9 +140,9 @@ class DepthEstimator:
         left_img = load_image(left, self.color_order)
         right_img = load_image(right, self.color_order)
         if left_img.shape != right_img.shape:
+            (lh, lw), (rh, rw) = left_img.shape[:2], right_img.shape[:2]
             raise ImageError(
-                f"left is {left_img.shape[1]}x{left_img.shape[0]} but right is {right_img.shape[1]}x{right_img.shape[0]}",
-                right if not isinstance(right, np.ndarray) else None,
+                f"left is {lw}x{lh} but right is {rw}x{rh}", right if not isinstance(right, np.ndarray) else None
             )
         h, w = left_img.shape[:2]
         if self.calibration is not None and self.calibration.image_size not in (None, (w, h)):
@@ -172,11 +172,14 @@ class DepthEstimator:
         raw = self.session.run(batch_l, batch_r)
         t3 = time.perf_counter()
         timings["inference"] = (t3 - t2) * 1e3
-        if not np.all(np.isfinite(raw)):
-            bad = int(np.count_nonzero(~np.isfinite(raw)))
-            raise InferenceError(f"model output has {bad} non-finite disparities of {raw.size}", self.model_path)
+        net_disparity = unpad(raw, pad)[0, 0]  # the padded border is not ours to judge
+        if not np.all(np.isfinite(net_disparity)):
+            bad = int(np.count_nonzero(~np.isfinite(net_disparity)))
+            raise InferenceError(
+                f"model output has {bad} non-finite disparities of {net_disparity.size}", self.model_path
+            )
 
-        disparity = resize_disparity(unpad(raw, pad)[0, 0], (w, h))
+        disparity = resize_disparity(net_disparity, (w, h))
         # max_disparity is in network pixels; at input resolution it grows with the same width ratio.
         max_disp = self.session.max_disparity * (w / net_size[0])
         window = rect.valid_left() if rect is not None else None

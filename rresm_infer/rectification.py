@@ -35,7 +35,9 @@ class StereoRectifier:
             flags=cv2.CALIB_ZERO_DISPARITY, alpha=self.alpha,
         )
         if abs(self.P2[1, 3]) > abs(self.P2[0, 3]):
-            raise CalibrationError("the cameras are stacked vertically; only side-by-side stereo is supported", c.source)
+            raise CalibrationError(
+                "the cameras are stacked vertically; only side-by-side stereo is supported", c.source
+            )
         if self.P2[0, 3] >= 0:
             # A positive Tx means the "right" camera sits to the left: disparities would come out negative.
             raise CalibrationError("T points left: the left and right cameras look swapped", c.source)
@@ -64,7 +66,8 @@ class StereoRectifier:
     def _check(self, image: np.ndarray, which: str) -> None:
         h, w = image.shape[:2]
         if (w, h) != self.image_size:
-            raise ImageError(f"{which} image is {w}x{h}, the rectifier was built for {self.image_size[0]}x{self.image_size[1]}")
+            bw, bh = self.image_size
+            raise ImageError(f"{which} image is {w}x{h}, the rectifier was built for {bw}x{bh}")
 
     def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rectified (left, right), same size and dtype as the inputs; pixels from outside the image are 0."""

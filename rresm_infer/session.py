@@ -191,7 +191,9 @@ def default_model_path() -> Path:
     folder = models_folder()
     onnx_path, card_path = folder / DEFAULT_MODEL_FILE, folder / DEFAULT_MODEL_CARD
     if not onnx_path.is_file():
-        raise ModelError(f"no default model is installed (expected {DEFAULT_MODEL_FILE}); give a model path (--model)", folder)
+        raise ModelError(
+            f"no default model is installed (expected {DEFAULT_MODEL_FILE}); give a model path (--model)", folder
+        )
     verify_against_card(onnx_path, card_path)
     return onnx_path
 
@@ -205,10 +207,14 @@ def verify_against_card(onnx_path: Path, card_path: Path) -> None:
     except FileNotFoundError:
         raise ModelError("model card is missing; cannot verify the model", card_path) from None
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise ModelError(f"model card has no usable files.{onnx_path.name}.sha256 ({type(e).__name__}: {e})", card_path) from None
+        raise ModelError(
+            f"model card has no usable files.{onnx_path.name}.sha256 ({type(e).__name__}: {e})", card_path
+        ) from None
     size = onnx_path.stat().st_size
     if expected_bytes is not None and int(expected_bytes) != size:
-        raise ModelError(f"model is {size} bytes, its card says {expected_bytes}: incomplete or replaced file", onnx_path)
+        raise ModelError(
+            f"model is {size} bytes, its card says {expected_bytes}: incomplete or replaced file", onnx_path
+        )
     digest = hashlib.sha256()
     with open(onnx_path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):

@@ -3,6 +3,9 @@
 Every file is encoded in memory first and only then written (temp name + rename), so an encoding error leaves
 nothing behind and a crash never leaves a half file; if a write fails, the files already written for this pair
 are removed again.
+
+The uint16 PNGs (value x 256, 0 = unknown) hold 0..255.99 mm and 0..255.99 px; anything beyond is stored as
+unknown, so use the float TIFF where depths can be larger.
 """
 from __future__ import annotations
 
@@ -96,8 +99,9 @@ def encode_outputs(
     if result.depth is not None:
         files[f"{stem}_depth_color.png"] = encode_image(".png", colorize_depth(result.depth))
     if save_rectified:
-        files[f"{stem}_rect_left.png"] = encode_image(".png", convert_color_order(result.rectified_left, result.color_order, "BGR"))
-        files[f"{stem}_rect_right.png"] = encode_image(".png", convert_color_order(result.rectified_right, result.color_order, "BGR"))
+        for side, picture in (("left", result.rectified_left), ("right", result.rectified_right)):
+            bgr = convert_color_order(picture, result.color_order, "BGR")
+            files[f"{stem}_rect_{side}.png"] = encode_image(".png", bgr)
     if ply and result.Q is not None:
         files[f"{stem}.ply"] = encode_ply(result.points(), result.point_colors())
     return files
