@@ -177,13 +177,15 @@ DEFAULT_MODEL_CARD = "rresm_default.json"
 
 def models_folder() -> Path:
     """Where the shipped model lives: the ``rresm_infer.models`` package when installed, else ``<repo>/models``."""
+    fallback = Path(__file__).resolve().parents[1] / "models"
     try:
-        folder = Path(str(files("rresm_infer.models")))
-        if folder.is_dir():
-            return folder
-    except (ModuleNotFoundError, TypeError):
-        pass
-    return Path(__file__).resolve().parents[1] / "models"
+        # Joining a name first: for a namespace package files() gives a MultiplexedPath, whose str() is no path,
+        # while its joinpath() returns a real one.
+        probe = files("rresm_infer.models") / DEFAULT_MODEL_CARD
+    except ModuleNotFoundError:
+        return fallback
+    folder = Path(str(probe)).parent
+    return folder if folder.is_dir() else fallback
 
 
 def default_model_path() -> Path:

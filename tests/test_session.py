@@ -167,3 +167,20 @@ def test_models_folder_falls_back_to_repo():
 def test_toy_model_is_valid_onnx(model_factory):
     m = onnx.load(str(model_factory(c=1.0)))
     assert {p.key for p in m.metadata_props} >= {"pad_multiple", "max_disparity", "input_color_order"}
+
+
+def test_models_folder_from_an_installed_namespace_package(tmp_path):
+    """Installed, ``rresm_infer.models`` is a package without __init__.py; the folder must still be found."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "rresm_default.json").write_text("{}")
+    repo = Path(__file__).parents[1]
+    script = (f"import sys; sys.path.insert(0, {str(repo)!r}); import rresm_infer; "
+              f"rresm_infer.__path__.append({str(tmp_path)!r}); "
+              "from rresm_infer.session import models_folder; print(models_folder())")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert Path(out.stdout.strip()) == tmp_path / "models"
