@@ -58,6 +58,7 @@ def test_calibrated_pipeline(constant_model, toy_calibration):
     est = DepthEstimator(constant_model, toy_calibration)
     left, right = image(6), image(7)
     r = est.predict(left, right)
+    assert est.rectifier((64, 48)) is est.rectifier((64, 48))  # built once per size, then reused
     rect = StereoRectifier(toy_calibration, (64, 48))
     ref_l, ref_r = rect.rectify(left, right)
     np.testing.assert_array_equal(r.rectified_left, ref_l)
