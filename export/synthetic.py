@@ -25,6 +25,7 @@ import argparse
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from statistics import NormalDist
 
 import cv2
 import numpy as np
@@ -37,20 +38,9 @@ DEPTH_RANGE_MM = (20.0, 200.0)
 MAX_DISPARITY_STEP = 0.85
 
 
-def _gaussian_quantiles(levels: int) -> np.ndarray:
-    """Standard-normal quantiles at the centres of ``levels`` equiprobable bins (inverse error function by Newton)."""
-    p = (np.arange(levels, dtype=np.float64) + 0.5) / levels
-    y = 2.0 * p - 1.0
-    x = np.zeros_like(y)
-    for _ in range(60):  # erf(x) = y; converges in a handful of steps, 60 is a safe bound on 256 values
-        err = np.array([math.erf(v) for v in x]) - y
-        x -= err / (2.0 / math.sqrt(math.pi) * np.exp(-x * x))
-    return (math.sqrt(2.0) * x).astype(np.float32)
-
-
-# Sensor noise from one random byte a pixel through this table: several times faster than numpy's normal sampler
-# and indistinguishable from Gaussian at 8-bit output.
-_GAUSS_LUT = _gaussian_quantiles(256)
+# Sensor noise from one random byte a pixel through a table of Gaussian quantiles: several times faster than numpy's
+# normal sampler and indistinguishable from Gaussian at 8-bit output.
+_GAUSS_LUT = np.array([NormalDist().inv_cdf((k + 0.5) / 256) for k in range(256)], dtype=np.float32)
 
 
 @dataclass(frozen=True)
@@ -93,41 +83,71 @@ class _Camera:
         return self.focal * self.baseline
 
 
+class _RowLookup:
+    """Row-wise piecewise-linear interpolation with fixed knots: ``lookup(values, queries)[r]`` interpolates
+    ``values[r]`` at ``queries[r]`` on the knots of row r.
+
+    The knots must increase along each row and span that row's queries. All rows go through one ``np.interp``:
+    offsetting row r by r * stride makes the concatenated knots globally increasing.
+    """
+
+    def __init__(self, knots: np.ndarray) -> None:
+        stride = float(knots.max() - knots.min()) + 16.0
+        self._offset = (np.arange(knots.shape[0], dtype=np.float64) * stride)[:, None]
+        self._knots = (knots + self._offset).ravel()
+
+    def __call__(self, values: np.ndarray, queries: np.ndarray) -> np.ndarray:
+        flat = np.interp((queries + self._offset).ravel(), self._knots, values.ravel())
+        return flat.reshape(queries.shape)
+
+
 @dataclass(frozen=True)
 class _Grid:
-    """The left-view sampling grid of the tissue layers: column ``j`` is left-image column ``x0 + j``."""
+    """The left-view sampling grid of the tissue layers: column ``j`` is left-image column ``x0 + j``; wider than the
+    image so that it covers everything the right camera sees."""
 
     x0: int
+    height: int
     width: int
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.height, self.width
 
     def columns(self) -> np.ndarray:
         return np.arange(self.x0, self.x0 + self.width, dtype=np.float64)
+
+    def coarse_coords(self, cam: _Camera, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """Left-image (x - cx, y - cy) of every ``step``-th grid sample: a row vector and a column vector."""
+        return ((self.columns()[::step] - cam.cx)[None, :], (np.arange(self.height)[::step] - cam.cy)[:, None])
 
 
 @dataclass
 class _Tissue:
     inv_depth: np.ndarray  # (H, grid.width) float64, 1/mm
-    alpha: np.ndarray | None  # (H, grid.width) float32 presence, present where >= 0.5; None: present everywhere
+    alpha: np.ndarray | None  # (H, grid.width) float32; the layer is present where alpha >= 0.5; None: everywhere
     colour: np.ndarray  # (H, grid.width, 3) float32 linear RGB, albedo times diffuse light
-    specular: tuple[np.ndarray, np.ndarray]  # (H, grid.width) float32 highlight seen from the left / right camera
+    specular_left: np.ndarray  # (H, grid.width) float32 highlight seen from the left camera
+    specular_right: np.ndarray  # the same seen from the right camera
+    to_grid: _RowLookup  # right-image column -> grid column of the point of this surface it sees
 
 
 @dataclass(frozen=True)
 class _Shaft:
     tip: np.ndarray  # centre of the hemispherical tip, mm, left camera frame
-    axis: np.ndarray  # unit vector from the tip along the shaft, away from the tip
+    axis: np.ndarray  # unit vector from the tip along the shaft
     radius: float
     metal_length: float  # mm of bright metal behind the tip; the rest of the shaft is dark plastic
     metal: np.ndarray  # linear RGB
     plastic: np.ndarray
     shininess: float
-    far_depth: float  # largest depth of the visible part of the axis, mm (for the coarse culling margin)
+    far_depth: float  # largest depth of the visible part of the axis, mm (sets the coarse culling margin)
 
 
 @dataclass
 class _Hits:
-    """What one view's rays hit on one surface: ``depth`` (inf: missed), colour and highlight where shaded, and for
-    a layer with a soft border its ``alpha`` (the layer counts as hit where alpha >= 0.5)."""
+    """What the rays through some pixels hit on one surface: ``depth`` (mm, inf: missed), and where shaded its
+    linear colour and highlight. For a layer with a soft border, ``alpha`` too (hit where alpha >= 0.5)."""
 
     depth: np.ndarray
     colour: np.ndarray | None = None
@@ -135,36 +155,37 @@ class _Hits:
     alpha: np.ndarray | None = None
 
 
-def _srgb_to_linear(rgb: tuple[float, float, float]) -> np.ndarray:
+@dataclass
+class _Scene:
+    cam: _Camera
+    grid: _Grid
+    light: np.ndarray  # position of the light, mm, left camera frame
+    tissues: list[_Tissue]  # [background, optional front flap with a soft border]
+    shafts: list[_Shaft]
+    grid_columns: np.ndarray  # (H, grid.width) float64 grid column of every sample
+    column_lookup: _RowLookup  # interpolation of grid maps at real-valued grid columns
+
+
+def _srgb_to_linear(rgb: tuple[float, float, float] | np.ndarray) -> np.ndarray:
     return np.asarray(rgb, dtype=np.float32) ** 2.2
 
 
 # Tissue colours (sRGB): pink mucosa, pale pink, dark red, fat yellow, liver brown-red; vessels are darker red.
-_TISSUE_PALETTE = np.stack(
-    [_srgb_to_linear(c) for c in ((0.82, 0.40, 0.36), (0.92, 0.60, 0.55), (0.62, 0.18, 0.16), (0.93, 0.80, 0.48),
-                                  (0.55, 0.20, 0.14))]
-)
+_TISSUE_PALETTE = _srgb_to_linear([(0.82, 0.40, 0.36), (0.92, 0.60, 0.55), (0.62, 0.18, 0.16), (0.93, 0.80, 0.48),
+                                   (0.55, 0.20, 0.14)])
 _VESSEL_COLOUR = _srgb_to_linear((0.40, 0.04, 0.06))
 
 
-def _interp_rows(knots_x: np.ndarray, knots_v: np.ndarray, queries: np.ndarray) -> np.ndarray:
-    """Row-wise piecewise-linear interpolation: row r of ``queries`` looked up in (knots_x[r], knots_v[r]).
-
-    ``knots_x`` must increase along each row and span each row's queries. All rows go through one ``np.interp`` call:
-    offsetting row r by r * stride makes the concatenated knots globally increasing.
-    """
-    h = knots_x.shape[0]
-    lo = min(float(knots_x.min()), float(queries.min()))
-    stride = max(float(knots_x.max()), float(queries.max())) - lo + 16.0
-    offset = (np.arange(h, dtype=np.float64) * stride)[:, None]
-    values = np.broadcast_to(knots_v, knots_x.shape)
-    out = np.interp((queries + offset).ravel(), (knots_x + offset).ravel(), values.ravel())
-    return out.reshape(queries.shape)
+def _resize(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Bicubic resize to (height, width); a no-op at that size already."""
+    if image.shape[:2] == shape:
+        return image
+    return cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
 
 
 def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], cell: float) -> np.ndarray:
     """Zero-mean, roughly unit-variance noise with features about ``cell`` px wide: a random lattice with spacing
-    ``cell``, bicubic-interpolated straight onto the output (cost follows the output size, not the lattice's)."""
+    ``cell``, bicubic-interpolated straight onto the output (the cost follows the output size)."""
     h, w = shape
     cell = max(cell, 1.0)
     lattice = rng.standard_normal((int(h / cell) + 5, int(w / cell) + 5)).astype(np.float32)
@@ -177,17 +198,21 @@ def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], cell: float)
 
 def _fractal_noise(rng: np.random.Generator, shape: tuple[int, int], cell: float, octaves: int,
                    persistence: float = 0.5) -> np.ndarray:
-    """Sum of ``octaves`` smooth noises, each half the feature size and ``persistence`` times the amplitude."""
-    out = np.zeros(shape, np.float32)
+    """Sum of ``octaves`` smooth noises, each half the feature size and ``persistence`` times the amplitude of the
+    previous, normalised to unit variance. Coarse octaves are drawn on coarse grids (about 6 samples per feature)
+    and upsampled as the finer ones are added, so the cost is about that of the finest octave."""
+    acc = np.zeros((2, 2), np.float32)
     amp, norm = 1.0, 0.0
     for k in range(octaves):
         c = cell / 2 ** k
-        if c < 1.5:  # finer than the pixels: would only alias
+        if c < 1.5 and k > 0:  # finer than the pixels: would only alias
             break
-        out += np.float32(amp) * _smooth_noise(rng, shape, c)
+        factor = max(1, int(c // 6))
+        sub = (max(2, -(-shape[0] // factor)), max(2, -(-shape[1] // factor)))
+        acc = _resize(acc, sub) + np.float32(amp) * _smooth_noise(rng, sub, c / factor)
         norm += amp * amp
         amp *= persistence
-    return out / np.float32(math.sqrt(max(norm, 1e-12)))
+    return _resize(acc, shape) / np.float32(math.sqrt(norm))
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:
@@ -195,46 +220,52 @@ def _smoothstep(x: np.ndarray) -> np.ndarray:
     return x * x * (3.0 - 2.0 * x)
 
 
-def _slope_limited(w_plane: np.ndarray, w_full: np.ndarray, fb: float) -> np.ndarray:
-    """Blend ``w_plane + s (w_full - w_plane)`` with the largest s <= 1 whose disparity never rises faster than
-    MAX_DISPARITY_STEP px per column (the plane alone must already satisfy it)."""
-    step_p = fb * np.diff(w_plane, axis=1)
-    step_r = fb * np.diff(w_full - w_plane, axis=1)
-    rising = step_r > 1e-12
-    s = 1.0
-    if rising.any():
-        s = min(1.0, float(np.min((MAX_DISPARITY_STEP - step_p[rising]) / step_r[rising])))
-    return w_plane + max(s, 0.0) * (w_full - w_plane)
+def _slope_limited(w_plane: np.ndarray, w_full: np.ndarray, plane_step: float, fb: float) -> np.ndarray:
+    """Blend ``w_plane + s (w_full - w_plane)`` with the largest s <= 1 whose disparity never rises by more than
+    MAX_DISPARITY_STEP px from one column to the next. The plane's own step ``plane_step`` (px per column) is the
+    same everywhere and below the limit, so the binding column is the one where ``w_full`` rises most."""
+    worst = float(np.max(np.diff(w_full, axis=1))) * fb
+    if worst <= MAX_DISPARITY_STEP:
+        return w_full
+    s = (MAX_DISPARITY_STEP - plane_step) / (worst - plane_step)
+    return w_plane + s * (w_full - w_plane)
+
+
+def _wavy_distance(rng: np.random.Generator, cam: _Camera, xs: np.ndarray, ys: np.ndarray,
+                   amplitude: float) -> np.ndarray:
+    """Signed distance in px to a random wavy line through the view (sum of three sines of growing frequency)."""
+    theta = rng.uniform(0.0, 2.0 * math.pi)
+    along = -math.sin(theta) * xs + math.cos(theta) * ys
+    across = math.cos(theta) * xs + math.sin(theta) * ys + rng.uniform(-0.35, 0.35) * min(cam.width, cam.height)
+    for period in (0.3, 0.1, 0.03):
+        across = across + amplitude * period * np.sin(along / (period * cam.focal) + rng.uniform(0, 2 * math.pi))
+    return across
 
 
 def _tissue_inverse_depth(rng: np.random.Generator, cam: _Camera, grid: _Grid, centre_depth: float,
                           depth_range: tuple[float, float]) -> np.ndarray:
     """Inverse depth of a smooth tissue surface on the grid: a tilted plane times a multi-scale relief with folds."""
-    h = cam.height
     u = (grid.columns() - cam.cx) / cam.focal
-    v = (np.arange(h, dtype=np.float64) - cam.cy) / cam.focal
+    v = (np.arange(grid.height, dtype=np.float64) - cam.cy) / cam.focal
     # A plane n.P = k has 1/Z = (n_x u + n_y v + n_z) / k: linear in the image coordinates.
     tilt, azimuth = rng.uniform(0.0, 1.0) ** 1.5 * math.radians(65.0), rng.uniform(0.0, 2.0 * math.pi)
     nx, ny, nz = math.sin(tilt) * math.cos(azimuth), math.sin(tilt) * math.sin(azimuth), math.cos(tilt)
     gx = float(np.clip(nx / nz / centre_depth, -0.5 / cam.baseline, 0.5 / cam.baseline))
     w_plane = (1.0 + ny / nz * v)[:, None] / centre_depth + gx * u[None, :]
 
-    # Relief in physical-ish units: feature sizes are angles (px = angle * focal), so a small image at the same
-    # focal sees the same statistics as a crop of a large one.
-    shape = (h, grid.width)
-    relief = 0.25 * rng.uniform(0.2, 1.0) * _fractal_noise(rng, shape, rng.uniform(0.25, 0.5) * cam.focal, 3, 0.45)
-    for _ in range(rng.integers(0, 4)):  # folds: a crease or ridge along a wavy line
-        theta = rng.uniform(0.0, math.pi)
-        xs = (grid.columns() - cam.cx)[None, :]
-        ys = (np.arange(h) - cam.cy)[:, None]
-        along = -math.sin(theta) * xs + math.cos(theta) * ys
-        across = math.cos(theta) * xs + math.sin(theta) * ys - rng.uniform(-0.4, 0.4) * cam.width
-        across = across + 0.03 * cam.focal * np.sin(along / (rng.uniform(0.08, 0.25) * cam.focal)
-                                                   + rng.uniform(0, 2 * math.pi))
+    # The relief is smooth: drawn on a 4x coarser grid. Feature sizes are angles (px = angle * focal), so a small
+    # image at the same focal sees the statistics of a crop of a large one.
+    step = 4
+    xs, ys = grid.coarse_coords(cam, step)
+    coarse = (ys.shape[0], xs.shape[1])
+    relief = 0.25 * rng.uniform(0.2, 1.0) * _fractal_noise(rng, coarse, rng.uniform(0.25, 0.5) * cam.focal / step,
+                                                            3, 0.45)
+    for _ in range(rng.integers(0, 4)):  # folds: a crease or a ridge along a wavy line
+        across = _wavy_distance(rng, cam, xs, ys, 0.1 * cam.focal)
         width = rng.uniform(0.02, 0.08) * cam.focal
         relief = relief + rng.uniform(-0.25, 0.2) * np.exp(-(across / width) ** 2).astype(np.float32)
-    w_full = w_plane * np.exp(relief.astype(np.float64))
-    w = _slope_limited(w_plane, w_full, cam.fb)
+    relief_full = _resize(relief.astype(np.float32), grid.shape).astype(np.float64)
+    w = _slope_limited(w_plane, w_plane * np.exp(relief_full), cam.baseline * gx, cam.fb)
     return np.clip(w, 1.0 / depth_range[1], 1.0 / depth_range[0])
 
 
@@ -242,15 +273,15 @@ def _vessel_map(rng: np.random.Generator, shape: tuple[int, int], scale: float) 
     """Branching dark curves (vessel trees) as a float32 coverage map in [0, 1]; ``scale`` is px per unit size."""
     h, w = shape
     canvas = np.zeros(shape, np.float32)
+    step = max(2.0, 4.0 * scale)
     for _ in range(rng.integers(2, 7)):
-        # Each branch: (x, y, heading, thickness, remaining steps); a loop over branches, not pixels.
+        # A stack of branches (x, y, heading, thickness, steps): the loop runs over branch segments, not pixels.
         stack = [(rng.uniform(-0.1, 1.1) * w, rng.uniform(-0.1, 1.1) * h, rng.uniform(0, 2 * math.pi),
                   rng.uniform(1.5, 5.0) * scale, int(rng.integers(20, 60)))]
         strength = rng.uniform(0.35, 1.0)
         while stack:
             x, y, heading, thick, steps = stack.pop()
             pts = [(x, y)]
-            step = max(2.0, 4.0 * scale)
             for _ in range(steps):
                 heading += rng.normal(0.0, 0.25)
                 x, y = x + step * math.cos(heading), y + step * math.sin(heading)
@@ -261,42 +292,43 @@ def _vessel_map(rng: np.random.Generator, shape: tuple[int, int], scale: float) 
             line = np.round(np.asarray(pts) * 4).astype(np.int32)  # 2 fractional bits: sub-pixel placement
             cv2.polylines(canvas, [line], False, float(strength * min(1.0, thick)), max(1, int(round(thick))),
                           cv2.LINE_AA, shift=2)
-            thick *= 0.8
-    return cv2.GaussianBlur(canvas, (0, 0), max(0.6, 0.5 * scale))
+    return cv2.GaussianBlur(canvas, (0, 0), max(0.8, 0.5 * scale))  # band-limited, like an optical image
 
 
-def _tissue_albedo(rng: np.random.Generator, cam: _Camera, shape: tuple[int, int]) -> np.ndarray:
-    """Linear-RGB albedo: palette mixtures, fat patches, multi-scale detail with low-contrast areas, vessels."""
+def _tissue_albedo(rng: np.random.Generator, cam: _Camera, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Linear-RGB albedo as a colour (palette mixtures and fat patches drawn 4x coarser, vessels) times a grey
+    detail factor whose contrast fades to almost nothing in places."""
     f = cam.focal
+    step = 4
+    coarse = (-(-shape[0] // step), -(-shape[1] // step))
     idx = rng.choice(len(_TISSUE_PALETTE), size=2, replace=False, p=(0.4, 0.25, 0.15, 0.05, 0.15))
     tint = rng.uniform(0.9, 1.1, 3).astype(np.float32)
     a, b = _TISSUE_PALETTE[idx[0]] * tint, _TISSUE_PALETTE[idx[1]] * tint
-    mix = _smoothstep(0.5 + 0.6 * _fractal_noise(rng, shape, rng.uniform(0.1, 0.3) * f, 3))
-    albedo = a[None, None, :] + mix[..., None] * (b - a)[None, None, :]
+    mix = _smoothstep(0.5 + 0.6 * _fractal_noise(rng, coarse, rng.uniform(0.1, 0.3) * f / step, 3))
+    base = a + mix[..., None] * (b - a)
     if rng.random() < 0.4:  # fat: yellow patches with soft borders
-        fat = _smoothstep(2.0 * (_fractal_noise(rng, shape, rng.uniform(0.08, 0.2) * f, 3) - rng.uniform(0.3, 1.2)))
-        albedo += fat[..., None] * (_TISSUE_PALETTE[3] * tint - albedo)
-    # Detail texture whose contrast fades to almost nothing in places: low-texture regions are where stereo fails.
-    contrast = 0.03 + 0.25 * _smoothstep(0.5 + 0.7 * _fractal_noise(rng, shape, 0.2 * f, 2))
-    detail = _fractal_noise(rng, shape, rng.uniform(0.01, 0.03) * f, 4, 0.6)
-    albedo *= np.exp(contrast * detail)[..., None]
+        fat = _fractal_noise(rng, coarse, rng.uniform(0.08, 0.2) * f / step, 3)
+        fat = _smoothstep(2.0 * (fat - rng.uniform(0.3, 1.2)))
+        base += fat[..., None] * (_TISSUE_PALETTE[3] * tint - base)
+    # Low-texture regions are where stereo fails.
+    contrast = 0.03 + 0.25 * _smoothstep(0.5 + 0.7 * _fractal_noise(rng, coarse, 0.2 * f / step, 2))
+    base_contrast = _resize(np.dstack([base, contrast]).astype(np.float32), shape)
+    albedo = base_contrast[..., :3]
     vessels = _vessel_map(rng, shape, f / 1035.0) * np.float32(rng.uniform(0.5, 0.95))
     albedo += vessels[..., None] * (_VESSEL_COLOUR * tint - albedo)
-    return np.clip(albedo, 0.0, 1.0).astype(np.float32)
+    detail = _fractal_noise(rng, shape, rng.uniform(0.01, 0.03) * f, 4, 0.6)
+    return albedo, np.exp(base_contrast[..., 3] * detail)
 
 
 def _shading(rng: np.random.Generator, cam: _Camera, grid: _Grid, inv_depth: np.ndarray,
-             light: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
-    """Diffuse light (inverse-square falloff from the light at the endoscope tip) and the specular highlight seen
-    from each camera, computed on a 4x coarser grid (lighting is smooth) and upsampled to the tissue grid."""
-    k = 4
-    h, w = inv_depth.shape
-    z = 1.0 / inv_depth[::k, ::k]
-    u = ((grid.columns()[::k] - cam.cx) / cam.focal)[None, :]
-    v = ((np.arange(h)[::k] - cam.cy) / cam.focal)[:, None]
-    p = np.stack(np.broadcast_arrays(u * z, v * z, z), axis=-1)
-    du, dv = np.gradient(p, axis=1), np.gradient(p, axis=0)
-    n = np.cross(dv, du)
+             light: np.ndarray) -> np.ndarray:
+    """(H, grid.width, 3): diffuse light (inverse-square falloff from the light at the endoscope tip) and the
+    specular highlight seen from the left and from the right camera. Drawn 4x coarser: lighting is smooth."""
+    step = 4
+    z = 1.0 / inv_depth[::step, ::step]
+    xs, ys = grid.coarse_coords(cam, step)
+    p = np.stack(np.broadcast_arrays(xs / cam.focal * z, ys / cam.focal * z, z), axis=-1)
+    n = np.cross(np.gradient(p, axis=0), np.gradient(p, axis=1))
     n /= np.linalg.norm(n, axis=-1, keepdims=True) + 1e-12
     n *= np.where(n[..., 2:3] > 0, -1.0, 1.0)  # face the camera
     to_light = light - p
@@ -305,85 +337,73 @@ def _shading(rng: np.random.Generator, cam: _Camera, grid: _Grid, inv_depth: np.
     diffuse = (0.15 + 0.85 * np.clip(np.sum(n * to_light, axis=-1), 0.0, 1.0)) / (dist[..., 0] ** 2)
 
     # Wet tissue: micro-relief perturbs the normals, so a smooth surface still glints in small scattered spots.
-    bump = 0.35 * np.stack([_fractal_noise(rng, z.shape, 6.0, 2), _fractal_noise(rng, z.shape, 6.0, 2)], axis=-1)
     nb = n.copy()
-    nb[..., :2] += bump
+    nb[..., 0] += 0.35 * _fractal_noise(rng, z.shape, 6.0, 2)
+    nb[..., 1] += 0.35 * _fractal_noise(rng, z.shape, 6.0, 2)
     nb /= np.linalg.norm(nb, axis=-1, keepdims=True)
     shininess, strength = rng.uniform(40.0, 120.0), rng.uniform(0.0, 1.5) ** 2
-    speculars = []
+    maps = [diffuse]
     for cam_x in (0.0, cam.baseline):
         to_eye = np.array([cam_x, 0.0, 0.0]) - p
         half = to_light + to_eye / np.linalg.norm(to_eye, axis=-1, keepdims=True)
         half /= np.linalg.norm(half, axis=-1, keepdims=True)
-        spec = strength * np.clip(np.sum(nb * half, axis=-1), 0.0, 1.0) ** shininess
-        speculars.append(cv2.resize(spec.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR))
-    diffuse_full = cv2.resize(diffuse.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-    return diffuse_full, (speculars[0], speculars[1])
+        maps.append(strength * np.clip(np.sum(nb * half, axis=-1), 0.0, 1.0) ** shininess)
+    return np.maximum(_resize(np.dstack(maps).astype(np.float32), grid.shape), 0.0)
 
 
 def _flap_alpha(rng: np.random.Generator, cam: _Camera, grid: _Grid) -> np.ndarray:
-    """Presence of a front tissue layer: one side of a wavy line through the view, with a soft (fuzzy) border."""
-    theta = rng.uniform(0.0, 2.0 * math.pi)
-    xs = (grid.columns() - cam.cx)[None, :]
-    ys = (np.arange(cam.height) - cam.cy)[:, None]
-    along = -math.sin(theta) * xs + math.cos(theta) * ys
-    across = math.cos(theta) * xs + math.sin(theta) * ys + rng.uniform(-0.3, 0.3) * min(cam.width, cam.height)
-    wobble = np.zeros_like(along)
-    for period in (0.3, 0.1, 0.03):
-        wobble += period * 0.12 * cam.focal * np.sin(along / (period * cam.focal) + rng.uniform(0, 2 * math.pi))
+    """Presence of a front tissue layer: one side of a wavy line through the view, with a soft (fuzzy) border.
+    The distance to the line is smooth, so it is drawn 4x coarser; the sharp step is applied at full resolution."""
+    xs, ys = grid.coarse_coords(cam, 4)
+    distance = _resize(_wavy_distance(rng, cam, xs, ys, 0.12 * cam.focal).astype(np.float32), grid.shape)
     fuzz = rng.uniform(1.0, 6.0) * cam.focal / 1035.0
-    return _smoothstep(0.5 + (across + wobble) / (2.0 * fuzz)).astype(np.float32)
+    return _smoothstep(0.5 + distance / np.float32(2.0 * fuzz))
 
 
 def _make_tissue(rng: np.random.Generator, cam: _Camera, grid: _Grid, centre_depth: float,
                  depth_range: tuple[float, float], light: np.ndarray, with_alpha: bool) -> _Tissue:
     inv_depth = _tissue_inverse_depth(rng, cam, grid, centre_depth, depth_range)
-    albedo = _tissue_albedo(rng, cam, (cam.height, grid.width))
-    diffuse, specular = _shading(rng, cam, grid, inv_depth, light)
+    albedo, detail = _tissue_albedo(rng, cam, grid.shape)
+    light_maps = _shading(rng, cam, grid, inv_depth, light)
     alpha = _flap_alpha(rng, cam, grid) if with_alpha else None
-    return _Tissue(inv_depth, alpha, albedo * diffuse[..., None], specular)
+    # Right-image column of every grid sample: x_r = x_l - f b w. Increasing along rows (slope-limited surface).
+    to_grid = _RowLookup(grid.columns()[None, :] - cam.fb * inv_depth)
+    colour = albedo * (detail * light_maps[..., 0])[..., None]
+    return _Tissue(inv_depth, alpha, colour, np.ascontiguousarray(light_maps[..., 1]),
+                   np.ascontiguousarray(light_maps[..., 2]), to_grid)
 
 
 def _shaft_hit(shaft: _Shaft, cam_x: float, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, ...]:
     """Nearest intersection of the rays (cam_x, 0, 0) + s (u, v, 1) with the shaft: a cylinder of the given radius
-    around the axis behind the tip, capped by a sphere at the tip. Returns depth (inf: miss), axial coordinate of
-    the hit (mm behind the tip centre) and the unit normal components."""
-    o = np.array([cam_x, 0.0, 0.0]) - shaft.tip
+    around the axis behind the tip, capped by a sphere at the tip. Returns the depth s (inf: miss), the axial
+    coordinate of the hit (mm behind the tip centre) and the unit normal (..., 3)."""
+    o = np.array([cam_x, 0.0, 0.0]) - shaft.tip  # ray origin relative to the tip centre
     a = shaft.axis
-    d = np.stack(np.broadcast_arrays(u, v, np.ones_like(u)), axis=-1)
-    da = d @ a
-    oa = float(o @ a)
-    d_perp = d - da[..., None] * a
-    o_perp = o - oa * a
-    qa = np.sum(d_perp * d_perp, axis=-1)
-    qb = 2.0 * (d_perp @ o_perp)
-    qc = float(o_perp @ o_perp) - shaft.radius ** 2
-    disc = qb * qb - 4.0 * qa * qc
+    oa, oo, r2 = float(o @ a), float(o @ o), shaft.radius ** 2
+    dd = u * u + v * v + 1.0
+    do = u * o[0] + v * o[1] + o[2]
+    da = u * a[0] + v * a[1] + a[2]
     with np.errstate(invalid="ignore", divide="ignore"):
-        s_cyl = (-qb - np.sqrt(disc)) / (2.0 * qa)
-    t_cyl = oa + s_cyl * da
-    s_cyl = np.where((disc >= 0) & (s_cyl > 0) & (t_cyl >= 0), s_cyl, np.inf)
-    sa = np.sum(d * d, axis=-1)
-    sb = 2.0 * (d @ o)
-    sc = float(o @ o) - shaft.radius ** 2
-    sdisc = sb * sb - 4.0 * sa * sc
-    with np.errstate(invalid="ignore"):
-        s_sph = (-sb - np.sqrt(sdisc)) / (2.0 * sa)
-    s_sph = np.where((sdisc >= 0) & (s_sph > 0), s_sph, np.inf)
+        # Cylinder: |o_perp + s d_perp|^2 = r^2, with d_perp.d_perp = dd - da^2 and d_perp.o_perp = do - da oa.
+        qa = dd - da * da
+        qb = do - da * oa  # half of the linear coefficient
+        s_cyl = (-qb - np.sqrt(qb * qb - qa * (oo - oa * oa - r2))) / qa
+        s_cyl = np.where((s_cyl > 0) & (oa + s_cyl * da >= 0), s_cyl, np.inf)  # NaN (no root) compares False
+        s_sph = (-do - np.sqrt(do * do - dd * (oo - r2))) / dd
+        s_sph = np.where(s_sph > 0, s_sph, np.inf)
     s = np.minimum(s_cyl, s_sph)
-    hit = np.isfinite(s)
-    s_f = np.where(hit, s, 0.0)
-    rel = o + s_f[..., None] * d  # hit point relative to the tip centre
-    t = rel @ a
-    on_cyl = s_cyl <= s_sph
-    normal = rel - np.where(on_cyl, np.maximum(t, 0.0), 0.0)[..., None] * a
-    normal /= np.linalg.norm(normal, axis=-1, keepdims=True) + 1e-12
+    s_f = np.where(np.isfinite(s), s, 0.0)
+    rel = np.stack([o[0] + s_f * u, o[1] + s_f * v, o[2] + s_f], axis=-1)  # hit point relative to the tip centre
+    t = oa + s_f * da
+    # The normal is the offset from the nearest point of the axis (or the tip centre), whose length is the radius.
+    normal = (rel - np.where(s_cyl <= s_sph, np.maximum(t, 0.0), 0.0)[..., None] * a) / shaft.radius
     return s, t, normal
 
 
 def _make_shafts(rng: np.random.Generator, cam: _Camera, grid: _Grid, tissue: _Tissue,
                  depth_range: tuple[float, float], count: int) -> list[_Shaft]:
-    """Rigid instruments entering from outside the view, tips in front of the tissue."""
+    """Rigid instruments entering from outside the view, tips in front of the tissue, nothing nearer than the
+    near end of the depth range."""
     half_u, half_v = cam.cx / cam.focal, cam.cy / cam.focal
     shafts = []
     for _ in range(count):
@@ -412,114 +432,91 @@ def _make_shafts(rng: np.random.Generator, cam: _Camera, grid: _Grid, tissue: _T
             if visible_z.min() - radius >= depth_range[0]:
                 break
             dz = dz / 2.0 + 0.05
-        metal = _srgb_to_linear(tuple(rng.uniform(0.3, 0.5) * np.array([1.0, 1.0, rng.uniform(1.0, 1.08)])))
-        plastic = _srgb_to_linear(tuple(np.full(3, rng.uniform(0.06, 0.2))))
+        metal = _srgb_to_linear(rng.uniform(0.3, 0.5) * np.array([1.0, 1.0, rng.uniform(1.0, 1.08)]))
+        plastic = _srgb_to_linear(np.full(3, rng.uniform(0.06, 0.2)))
         shafts.append(_Shaft(tip, axis, radius, rng.uniform(6.0, 25.0), metal, plastic, rng.uniform(60.0, 300.0),
                              float(visible_z.max())))
     return shafts
 
 
 def _shaft_candidates(shaft: _Shaft, cam: _Camera, cam_x: float) -> np.ndarray:
-    """Pixels of a view that may see the shaft: rays every 4 px against a shaft inflated by >= 4 px, upsampled.
-    Lets the exact intersection run on a fraction of the image."""
+    """Pixels of a view that may see the shaft: rays every 4 px against the shaft inflated by >= 5 px, each pixel
+    taking its nearest coarse ray. Lets the exact intersection run on a fraction of the image."""
     step = 4
-    xs = np.arange(0, cam.width + step, step, dtype=np.float64)
-    ys = np.arange(0, cam.height + step, step, dtype=np.float64)
-    u = ((xs - cam.cx) / cam.focal)[None, :]
-    v = ((ys - cam.cy) / cam.focal)[:, None]
+    u = ((np.arange(0, cam.width + step, step) - cam.cx) / cam.focal)[None, :]
+    v = ((np.arange(0, cam.height + step, step) - cam.cy) / cam.focal)[:, None]
     u, v = np.broadcast_arrays(u, v)
     margin = 5.0 * shaft.far_depth / cam.focal
     wide = _Shaft(shaft.tip, shaft.axis, shaft.radius + margin, 0.0, shaft.metal, shaft.plastic, 1.0,
                   shaft.far_depth)
-    coarse = np.isfinite(_shaft_hit(wide, cam_x, u, v)[0]).astype(np.uint8)
-    # Nearest coarse sample of pixel x is round(x / step): repeat each sample over its neighbourhood.
+    coarse = np.isfinite(_shaft_hit(wide, cam_x, u, v)[0])
     idx_x = np.clip(np.round(np.arange(cam.width) / step).astype(int), 0, coarse.shape[1] - 1)
     idx_y = np.clip(np.round(np.arange(cam.height) / step).astype(int), 0, coarse.shape[0] - 1)
-    return coarse[idx_y[:, None], idx_x[None, :]].astype(bool)
+    return coarse[idx_y[:, None], idx_x[None, :]]
 
 
-def _shaft_view(shaft: _Shaft, cam: _Camera, cam_x: float, xs: np.ndarray, candidates: np.ndarray,
-                light: np.ndarray, shade: bool) -> _Hits:
-    """Depth (and, with ``shade``, colour and highlight) of the shaft for the rays through columns ``xs`` (HxW,
-    any real values) on each row, evaluated only at ``candidates``."""
-    depth = np.full(xs.shape, np.inf)
-    rows, cols = np.nonzero(candidates)
-    if rows.size == 0:
-        return _Hits(depth, np.zeros(xs.shape + (3,), np.float32) if shade else None,
-                     np.zeros(xs.shape, np.float32) if shade else None)
-    u = (xs[rows, cols] - cam.cx) / cam.focal
-    v = (rows - cam.cy) / cam.focal
-    s, t, normal = _shaft_hit(shaft, cam_x, u, v)
-    depth[rows, cols] = s
-    if not shade:
-        return _Hits(depth)
-    hit = np.isfinite(s)
+def _shaft_colour(shaft: _Shaft, scene: _Scene, cam_x: float, u: np.ndarray, v: np.ndarray, s: np.ndarray,
+                  t: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear colour (N, 3) and highlight (N,) of shaft hits at depth ``s`` along rays (u, v) of the camera at
+    ``cam_x``, with axial coordinates ``t`` and normals ``normal``."""
+    cam = scene.cam
     p = np.stack([cam_x + s * u, s * v, s], axis=-1)
-    p[~hit] = shaft.tip
-    to_light = light - p
-    dist = np.linalg.norm(to_light, axis=-1, keepdims=True)
-    to_light /= dist
+    to_light = scene.light - p
+    dist = np.sqrt(np.sum(to_light * to_light, axis=-1))
+    to_light /= dist[:, None]
     lambert = np.clip(np.sum(normal * to_light, axis=-1), 0.0, 1.0)
-    # Metal near the tip, with two dark rings; plastic behind. Functions of the axial coordinate: same in both views.
-    is_metal = t < shaft.metal_length
-    ring = (np.abs(t - 0.6 * shaft.metal_length) < 0.6) | (np.abs(t - 0.8 * shaft.metal_length) < 0.4)
-    albedo = np.where(is_metal[:, None], shaft.metal, shaft.plastic) * np.where(ring, 0.3, 1.0)[:, None]
-    colour = albedo * ((0.1 + 0.9 * lambert) / dist[:, 0] ** 2)[:, None]
+    # Metal near the tip with two dark rings, plastic behind: functions of the axial coordinate, so the same in
+    # both views. Their edges are softened over 2.5 times a pixel's footprint on the surface (seen from between the
+    # cameras, so the same for both views): an aliased edge would be sampled differently by the two cameras.
+    from_mid = p - np.array([cam.baseline / 2.0, 0.0, 0.0])
+    mid_dist = np.sqrt(np.sum(from_mid * from_mid, axis=-1))
+    facing = np.abs(np.sum(normal * from_mid, axis=-1)) / mid_dist
+    soft = 2.5 * mid_dist / (cam.focal * np.maximum(facing, 0.15))
+    metal = _smoothstep((shaft.metal_length - t) / soft + 0.5)
+    ring = np.maximum(_smoothstep((0.6 - np.abs(t - 0.6 * shaft.metal_length)) / soft + 0.5),
+                      _smoothstep((0.4 - np.abs(t - 0.8 * shaft.metal_length)) / soft + 0.5))
+    albedo = shaft.plastic + metal[:, None] * (shaft.metal - shaft.plastic)
+    colour = albedo * ((1.0 - 0.7 * ring) * (0.1 + 0.9 * lambert) / (dist * dist))[:, None]
     to_eye = np.array([cam_x, 0.0, 0.0]) - p
-    half = to_light + to_eye / np.linalg.norm(to_eye, axis=-1, keepdims=True)
-    half /= np.linalg.norm(half, axis=-1, keepdims=True)
-    spec = np.where(is_metal, 1.0, 0.25) * np.clip(np.sum(normal * half, axis=-1), 0, 1) ** shaft.shininess
-    colour_img = np.zeros(xs.shape + (3,), np.float32)
-    spec_img = np.zeros(xs.shape, np.float32)
-    colour_img[rows, cols] = colour
-    spec_img[rows, cols] = spec
-    return _Hits(depth, colour_img, spec_img)
+    half = to_light + to_eye / np.sqrt(np.sum(to_eye * to_eye, axis=-1))[:, None]
+    cos_half = np.sum(normal * half, axis=-1) / np.sqrt(np.sum(half * half, axis=-1))
+    spec = (0.25 + 0.75 * metal) * np.clip(cos_half, 0.0, 1.0) ** shaft.shininess
+    return colour.astype(np.float32), spec.astype(np.float32)
 
 
-def _tissue_view(layer: _Tissue, cam: _Camera, grid: _Grid, cam_x: float, xs: np.ndarray, shade: bool) -> _Hits:
-    """Surface depth (and colour) of a tissue layer seen through columns ``xs`` (HxW) of the camera at ``cam_x``,
-    with the layer's alpha there (presence is alpha >= 0.5; the caller applies it).
+def _tissue_view(layer: _Tissue, scene: _Scene, right: bool, xs: np.ndarray | None, shade: bool) -> _Hits:
+    """A tissue layer seen by the left camera at its own pixels (``xs`` None) or by the right camera through
+    columns ``xs`` (HxW, real values in [0, width - 1]).
 
-    The left-grid column hit by the ray is found by inverting x_view = x_l - f cam_x w(x_l) row by row: exact for
-    the piecewise-linear surface, since the inverse of a monotone piecewise-linear map is piecewise linear.
+    The right camera's ray through x_r hits the surface at the grid column x_l with x_r = x_l - f b w(x_l). Inverting
+    that piecewise-linear, increasing map by linear interpolation is exact, and the disparity is x_l - x_r.
+    Presence (alpha >= 0.5) is left to the caller, which blends the soft border.
     """
-    cols = grid.columns()[None, :]
-    knots = cols - cam.focal * cam_x * layer.inv_depth
-    if cam_x == 0.0:
-        xl = xs
-    else:
-        xl = _interp_rows(knots, np.broadcast_to(cols, knots.shape), xs)
-    # Depth from the ray geometry: the hit lies where the view column and the grid column differ by its disparity.
-    if cam_x == 0.0:
-        w = _interp_rows(np.broadcast_to(cols, knots.shape), layer.inv_depth, xs)
-    else:
-        w = (xl - xs) / (cam.focal * cam_x)
-    depth = 1.0 / w
+    cam, grid = scene.cam, scene.grid
+    if not right:
+        inner = slice(-grid.x0, -grid.x0 + cam.width)
+        alpha = None if layer.alpha is None else layer.alpha[:, inner]
+        if not shade:
+            return _Hits(1.0 / layer.inv_depth[:, inner], alpha=alpha)
+        return _Hits(1.0 / layer.inv_depth[:, inner], layer.colour[:, inner], layer.specular_left[:, inner], alpha)
+    xl = layer.to_grid(scene.grid_columns, xs)
+    depth = cam.fb / (xl - xs)
     alpha = None
     if layer.alpha is not None:
-        alpha = _interp_rows(np.broadcast_to(cols, knots.shape), layer.alpha, xl).astype(np.float32)
+        alpha = scene.column_lookup(layer.alpha, xl - grid.x0).astype(np.float32)
     if not shade:
         return _Hits(depth, alpha=alpha)
     map_x = (xl - grid.x0).astype(np.float32)
-    map_y = np.broadcast_to(np.arange(cam.height, dtype=np.float32)[:, None], map_x.shape).copy()
-    colour = cv2.remap(layer.colour, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    view = 0 if cam_x == 0.0 else 1
-    spec = cv2.remap(layer.specular[view], map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    map_y = np.ascontiguousarray(np.broadcast_to(np.arange(cam.height, dtype=np.float32)[:, None], map_x.shape))
+    # Bicubic: bilinear resampling would leave the right view systematically blurrier than the left one.
+    colour = cv2.remap(layer.colour, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    spec = cv2.remap(layer.specular_right, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return _Hits(depth, colour, spec, alpha)
-
-
-@dataclass
-class _Scene:
-    cam: _Camera
-    grid: _Grid
-    light: np.ndarray
-    tissues: list[_Tissue]  # [background, optional front flap]
-    shafts: list[_Shaft]
 
 
 def _make_scene(rng: np.random.Generator, cam: _Camera, depth_range: tuple[float, float],
                 max_instruments: int) -> _Scene:
-    grid = _Grid(-3, cam.width + int(math.ceil(cam.fb / depth_range[0])) + 8)
+    grid = _Grid(-3, cam.height, cam.width + int(math.ceil(cam.fb / depth_range[0])) + 8)
     light = np.array([cam.baseline / 2.0, -1.0, 0.0])  # the light guide sits between the lenses, slightly above
     lo, hi = math.log(max(depth_range[0] * 1.5, 30.0)), math.log(min(depth_range[1] * 0.75, 150.0))
     centre = math.exp(rng.uniform(lo, hi))
@@ -527,53 +524,72 @@ def _make_scene(rng: np.random.Generator, cam: _Camera, depth_range: tuple[float
     if rng.random() < 0.45:
         tissues.append(_make_tissue(rng, cam, grid, centre * rng.uniform(0.55, 0.85), depth_range, light,
                                     with_alpha=True))
-    count = int(rng.choice(np.arange(max_instruments + 1))) if max_instruments > 0 else 0
-    return _Scene(cam, grid, light, tissues, _make_shafts(rng, cam, grid, tissues[0], depth_range, count))
+    count = int(rng.integers(0, max_instruments + 1)) if max_instruments > 0 else 0
+    shafts = _make_shafts(rng, cam, grid, tissues[0], depth_range, count)
+    columns = np.ascontiguousarray(np.broadcast_to(grid.columns()[None, :], grid.shape))
+    index = np.ascontiguousarray(np.broadcast_to(np.arange(grid.width, dtype=np.float64)[None, :], grid.shape))
+    return _Scene(cam, grid, light, tissues, shafts, columns, _RowLookup(index))
 
 
-def _trace(scene: _Scene, cam_x: float, xs: np.ndarray, shade: bool,
-           shaft_candidates: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """Nearest-surface depth of the view at ``cam_x`` through columns ``xs`` (HxW); with ``shade`` also its linear
-    colour (the front flap's soft border blended over what lies behind it) and specular highlight."""
-    tissue_hits = [_tissue_view(t, scene.cam, scene.grid, cam_x, xs, shade) for t in scene.tissues]
-    shaft_hits = [_shaft_view(s, scene.cam, cam_x, xs, c, scene.light, shade)
-                  for s, c in zip(scene.shafts, shaft_candidates)]
-    solid = [tissue_hits[0]] + shaft_hits  # everything but the flap, whose border is translucent
-    solid_depth = np.stack([h.depth for h in solid])
-    nearest = np.argmin(solid_depth, axis=0)
-    depth = np.take_along_axis(solid_depth, nearest[None], 0)[0]
-    flap = tissue_hits[1] if len(tissue_hits) > 1 else None
-    flap_front = None
-    if flap is not None:
-        flap_front = flap.depth < depth  # the flap's surface, present or not, lies in front of the solid hit
-        depth = np.where(flap_front & (flap.alpha >= 0.5), flap.depth, depth)
-    if not shade:
-        return depth, None, None
-    colour = np.take_along_axis(np.stack([h.colour for h in solid]), nearest[None, ..., None], 0)[0]
-    spec = np.take_along_axis(np.stack([h.specular for h in solid]), nearest[None], 0)[0]
-    if flap is not None:
-        # Soft border: the flap's alpha blends it over what it covers, while the ground truth switches at 0.5.
-        a = np.where(flap_front, flap.alpha, 0.0).astype(np.float32)
-        colour = colour + a[..., None] * (flap.colour - colour)
-        spec = spec + a * (flap.specular - spec)
+def _trace(scene: _Scene, right: bool, xs: np.ndarray, candidates: list[np.ndarray],
+           shade: bool) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Nearest-surface depth seen by one camera through columns ``xs`` (HxW; the left camera only at its own
+    pixels); with ``shade`` also the linear colour (the front flap's soft border blended over what lies behind it)
+    and the specular highlight. ``candidates``: per shaft, the pixels whose ray may hit it."""
+    cam_x = scene.cam.baseline if right else 0.0
+    queries = xs if right else None
+    back = _tissue_view(scene.tissues[0], scene, right, queries, shade)
+    depth = back.depth.copy()
+    colour = back.colour.copy() if shade else None
+    spec = back.specular.copy() if shade else None
+    cam = scene.cam
+    for shaft, cand in zip(scene.shafts, candidates):
+        rows, cols = np.nonzero(cand)
+        u, v = (xs[rows, cols] - cam.cx) / cam.focal, (rows - cam.cy) / cam.focal
+        s, t, normal = _shaft_hit(shaft, cam_x, u, v)
+        nearer = s < depth[rows, cols]
+        r, c = rows[nearer], cols[nearer]
+        depth[r, c] = s[nearer]
+        if shade:  # only where the shaft is seen
+            colour[r, c], spec[r, c] = _shaft_colour(shaft, scene, cam_x, u[nearer], v[nearer], s[nearer],
+                                                     t[nearer], normal[nearer])
+    if len(scene.tissues) > 1:
+        flap = _tissue_view(scene.tissues[1], scene, right, queries, shade)
+        in_front = flap.depth < depth  # the flap's surface, present or not, lies in front of the solid hit
+        if shade:
+            # Soft border: alpha blends the flap over what it covers, while the ground truth switches at 0.5.
+            a = np.where(in_front, flap.alpha, np.float32(0.0))
+            colour += a[..., None] * (flap.colour - colour)
+            spec += a * (flap.specular - spec)
+        depth = np.where(in_front & (flap.alpha >= 0.5), flap.depth, depth)
     return depth, colour, spec
 
 
-def _finish(rng: np.random.Generator, linear: np.ndarray, spec: np.ndarray, exposure: float, look: dict,
+# Tone curve with a soft shoulder (near instruments and highlights saturate gradually, as on a real sensor), then
+# sRGB-like gamma, as a table indexed by sqrt(radiance / 4): fine steps in the dark, where the gamma is steep.
+_TONE_SIZE = 4096
+_TONE_LUT = np.round(255.0 * (1.0 - np.exp(-1.4 * 4.0 * (np.arange(_TONE_SIZE) / (_TONE_SIZE - 1.0)) ** 2))
+                     ** (1.0 / 2.2)).astype(np.int16)
+
+
+def _finish(rng: np.random.Generator, linear: np.ndarray, spec: np.ndarray, gain: np.ndarray, look: dict,
             clean: bool) -> np.ndarray:
-    """Linear radiance -> 8-bit sRGB: exposure, highlights, vignetting, blur, sensor noise, gamma."""
-    img = linear * np.float32(exposure)
+    """Linear radiance -> 8-bit RGB: exposure and vignetting (``gain``, per pixel), highlights, blur, tone curve and
+    gamma, sensor noise."""
+    img = linear * gain[..., None]
     if not clean:
-        img = img + spec[..., None] * np.float32(look["spec_gain"])
-        img = img * look["vignette"][..., None]
+        img += (spec * (gain * np.float32(look["spec_gain"])))[..., None]
         if look["blur"] > 0.3:
             img = cv2.GaussianBlur(img, (0, 0), look["blur"])
-    # Soft shoulder instead of a hard clip: near instruments and highlights saturate gradually, as on a real sensor.
-    img = (1.0 - np.exp(np.float32(-1.4) * np.maximum(img, 0.0))) ** np.float32(1.0 / 2.2)
-    if not clean:
-        noise = _GAUSS_LUT[rng.integers(0, 256, img.shape, dtype=np.uint8)]
-        img = img + noise * np.float32(look["noise"]) * (0.5 + np.sqrt(img))
-    return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    img *= np.float32((_TONE_SIZE - 1) ** 2 / 4.0)
+    np.sqrt(np.maximum(img, 0.0, out=img), out=img)  # bicubic resampling may undershoot zero
+    out = np.take(_TONE_LUT, img.astype(np.int32), mode="clip")
+    if clean:
+        return out.astype(np.uint8)
+    # Shot noise is about constant after a square-root-like gamma: one noise level in 8-bit units.
+    noise = np.round(_GAUSS_LUT * np.float32(look["noise"] * 255.0)).astype(np.int16)
+    out += noise[rng.integers(0, 256, out.shape, dtype=np.uint8)]
+    return np.clip(out, 0, 255, out=out).astype(np.uint8)
 
 
 def render_pair(seed: int, height: int, width: int, focal_px: float = 1035.0, baseline_mm: float = 4.1, *,
@@ -590,38 +606,33 @@ def render_pair(seed: int, height: int, width: int, focal_px: float = 1035.0, ba
     rng = np.random.default_rng(seed)
     cam = _Camera(height, width, float(focal_px), float(baseline_mm))
     scene = _make_scene(rng, cam, depth_range_mm, max_instruments)
-    xs = np.broadcast_to(np.arange(width, dtype=np.float64)[None, :], (height, width))
+    xs = np.ascontiguousarray(np.broadcast_to(np.arange(width, dtype=np.float64)[None, :], (height, width)))
 
-    cand_l = [_shaft_candidates(s, cam, 0.0) for s in scene.shafts]
     cand_r = [_shaft_candidates(s, cam, cam.baseline) for s in scene.shafts]
-    depth_l, colour_l, spec_l = _trace(scene, 0.0, xs, True, cand_l)
-    depth_r, colour_r, spec_r = _trace(scene, cam.baseline, xs, True, cand_r)
-    disp_l = cam.fb / depth_l
-    disp_r = cam.fb / depth_r
+    depth_l, colour_l, spec_l = _trace(scene, False, xs, [_shaft_candidates(s, cam, 0.0) for s in scene.shafts],
+                                       True)
+    depth_r, colour_r, spec_r = _trace(scene, True, xs, cand_r, True)
 
-    # Occlusion: follow each left pixel's point to its continuous right column and ask what the right ray hits.
+    # Occlusion: follow each left pixel's point to its right column and ask what the right camera's ray there hits.
+    disp_l = cam.fb / depth_l
     xr = xs - disp_l
     outside = (xr < 0.0) | (xr > width - 1)
-    xr_in = np.clip(xr, 0.0, width - 1.0)
-    near_col = np.clip(np.round(xr_in).astype(int), 0, width - 1)
+    xr = np.clip(xr, 0.0, width - 1.0)
+    near_col = np.rint(xr).astype(np.intp)
     rows = np.arange(height)[:, None]
-    cand_q = [c[rows, near_col] for c in cand_r]
-    depth_seen, _, _ = _trace(scene, cam.baseline, xr_in, False, cand_q)
+    depth_seen, _, _ = _trace(scene, True, xr, [c[rows, near_col] for c in cand_r], False)
     occluded = outside | (depth_seen < depth_l * (1.0 - 1e-6))
 
-    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
-    r2 = ((xx - cam.cx) ** 2 + (yy - cam.cy) ** 2) / (cam.cx ** 2 + cam.cy ** 2)
-    look = {
-        "spec_gain": rng.uniform(0.5, 1.0),
-        "vignette": (1.0 - rng.uniform(0.15, 0.5) * r2).astype(np.float32),
-        "blur": rng.uniform(0.0, 1.2),
-        "noise": rng.uniform(0.003, 0.02),
-    }
-    # One exposure for both views (auto-exposure on the left image): bright near tissue, dark far tissue.
+    yy, xx = np.ogrid[0:height, 0:width]
+    r2 = (((xx - cam.cx) ** 2 + (yy - cam.cy) ** 2) / (cam.cx ** 2 + cam.cy ** 2)).astype(np.float32)
+    look = {"spec_gain": rng.uniform(0.5, 1.0), "blur": rng.uniform(0.0, 1.2), "noise": rng.uniform(0.003, 0.02)}
+    vignette = np.float32(0.0) if clean else np.float32(rng.uniform(0.15, 0.5))
+    # One exposure for both views (auto-exposure on the left image): near tissue bright, far tissue dark.
     exposure = 0.75 / max(float(np.percentile(colour_l[::4, ::4].max(axis=-1), 90)), 1e-12)
-    left = _finish(rng, colour_l, spec_l, exposure, look, clean)
-    right = _finish(rng, colour_r, spec_r, exposure, look, clean)
-    return SyntheticPair(left, right, disp_l.astype(np.float32), disp_r.astype(np.float32), occluded,
+    gain = np.float32(exposure) * (1.0 - vignette * r2)
+    left = _finish(rng, colour_l, spec_l, gain, look, clean)
+    right = _finish(rng, colour_r, spec_r, gain, look, clean)
+    return SyntheticPair(left, right, disp_l.astype(np.float32), (cam.fb / depth_r).astype(np.float32), occluded,
                          depth_l.astype(np.float32), cam.focal, cam.baseline)
 
 

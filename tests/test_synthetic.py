@@ -32,11 +32,13 @@ def _sample_rows(image: np.ndarray, xs: np.ndarray) -> np.ndarray:
 
 
 def _away_from_edges(disparity: np.ndarray, radius: int = 7) -> np.ndarray:
-    """Pixels farther than ``radius`` from any disparity jump (and from the soft flap borders that sit on them)."""
-    jump = np.zeros(disparity.shape, bool)
-    jump[:, 1:] |= np.abs(np.diff(disparity, axis=1)) > 0.5
-    jump[1:, :] |= np.abs(np.diff(disparity, axis=0)) > 0.5
-    near = cv2.dilate(jump.astype(np.uint8), np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)).astype(bool)
+    """Pixels farther than ``radius`` from any disparity jump or kink (where surfaces meet or the depth clips):
+    where bilinear interpolation of a disparity map is accurate."""
+    rough = np.zeros(disparity.shape, bool)
+    rough[:, 1:] |= np.abs(np.diff(disparity, axis=1)) > 0.5
+    rough[1:, :] |= np.abs(np.diff(disparity, axis=0)) > 0.5
+    rough[:, 1:-1] |= np.abs(np.diff(disparity, 2, axis=1)) > 0.05
+    near = cv2.dilate(rough.astype(np.uint8), np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)).astype(bool)
     return ~near
 
 
@@ -50,8 +52,9 @@ def _clear_in_both_views(p, radius: int = 7) -> np.ndarray:
 
 
 def test_scene_kinds_are_covered(clean_pairs):
-    jumps = [not _away_from_edges(p.disparity_left).all() for p in clean_pairs]
-    assert any(jumps) and not all(jumps)
+    # Occlusion away from the left border needs a nearer surface in front of a farther one (instrument, flap).
+    inner = [bool((p.occlusion_left & (np.arange(SIZE[1]) >= p.disparity_left)).any()) for p in clean_pairs]
+    assert any(inner) and not all(inner)
 
 
 def test_types_and_ranges(clean_pairs):
@@ -74,9 +77,9 @@ def test_right_view_warped_by_left_disparity_matches_left(clean_pairs):
         warped = _sample_rows(p.right, xs)
         ok = ~p.occlusion_left & _clear_in_both_views(p)
         err = np.abs(warped - p.left.astype(np.float32)).max(axis=-1)[ok]
-        assert ok.mean() > 0.2
+        assert ok.mean() > 0.1
         # Left and right are two samplings of the same texture: only interpolation separates them.
-        assert err.mean() < 1.5 and np.percentile(err, 99) < 10.0
+        assert err.mean() < 1.0 and np.percentile(err, 99) < 8.0
 
 
 def test_disparities_are_left_right_consistent(clean_pairs):
@@ -136,13 +139,13 @@ def test_shaft_hits_lie_on_the_surface_and_rays_before_them_miss():
         assert (distance_to_shaft(miss_points) > shaft.radius - 1e-9).all()
 
 
-def test_interp_rows_matches_per_row_numpy():
+def test_row_lookup_matches_per_row_numpy():
     rng = np.random.default_rng(3)
     knots = np.cumsum(rng.uniform(0.1, 2.0, (5, 40)), axis=1)
     values = rng.normal(size=(5, 40))
     queries = rng.uniform(knots[:, :1], knots[:, -1:], (5, 30))
     expected = np.stack([np.interp(q, k, v) for q, k, v in zip(queries, knots, values)])
-    np.testing.assert_allclose(synthetic._interp_rows(knots, values, queries), expected, atol=1e-9)
+    np.testing.assert_allclose(synthetic._RowLookup(knots)(values, queries), expected, atol=1e-9)
 
 
 def test_same_seed_same_arrays_other_seed_other_arrays():
