@@ -94,6 +94,14 @@ def validate(model: RRESM, data: Dataset, device: torch.device, bf16: bool, max_
     return err / max(count, 1)
 
 
+def replica_max_difference(model: torch.nn.Module) -> float:
+    """Largest |difference| of any parameter between this process and the others (DDP must keep it at 0)."""
+    flat = torch.cat([p.detach().float().flatten() for p in model.parameters()])
+    gathered = [torch.empty_like(flat) for _ in range(dist.get_world_size())]
+    dist.all_gather(gathered, flat)
+    return max(float((g - flat).abs().max()) for g in gathered)
+
+
 def save_atomic(obj: dict, path: Path) -> None:
     tmp = path.with_suffix(path.suffix + ".part")
     torch.save(obj, tmp)
@@ -177,8 +185,8 @@ def train(args: argparse.Namespace) -> Path:
 
         progress = tqdm(total=args.steps, initial=start_step, unit="step", dynamic_ncols=True)
 
-    def checkpoint(step: int) -> None:
-        state = {"config": config.to_dict(), "state_dict": model.state_dict(), "step": step}
+    def checkpoint(step: int, **extra) -> None:
+        state = {"config": config.to_dict(), "state_dict": model.state_dict(), "step": step, **extra}
         save_atomic({**state, "optimizer": optimizer.state_dict()}, out / "latest.pt")
         save_atomic({**state, "training_data": args.data, "crop": list(crop), "batch": args.batch * world}, out / "model.pt")
 
@@ -216,8 +224,9 @@ def train(args: argparse.Namespace) -> Path:
             if not math.isfinite(float(loss)):
                 raise FloatingPointError(f"loss became {float(loss)} at step {step}")
         epoch += 1
+    extra = {"replica_max_abs_diff": replica_max_difference(model)} if distributed else {}
     if rank == 0:
-        checkpoint(step)
+        checkpoint(step, **extra)
     if progress is not None:
         progress.close()
     log.close()

@@ -1,0 +1,100 @@
+"""Write the model card (``models/<name>.json``) of a trained, exported model.
+
+    python -m export.model_card --checkpoint models/rresm_default.pt --onnx models/rresm_default.onnx \
+        --log ~/runs/small/log.csv --eval synthetic=eval/synth/summary.json --eval middlebury=eval/mb/summary.json \
+        --out models/rresm_default.json [--note "..."]
+
+The card records what the runtime checks (each file's sha256 and size) and what a reader needs to trust the
+numbers: config, parameter counts, training data and steps, wall time and machine, metrics beside SGBM's from the
+same run, and the commands that reproduce them.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import platform
+from pathlib import Path
+
+from .config import RRESMConfig
+from .export_onnx import deployed_parameter_count
+from .rresm import RRESM
+from .train import file_sha256, load_checkpoint
+
+# Where the paper and the release differ, what this project builds, and why (README: "Paper vs release").
+CHOICES = {
+    "encoder": "trained at 0.3 x lr (release); the paper freezes it, but no pretrained MobileNetV4 file can be "
+               "loaded here, so a frozen random encoder would be useless. freeze_encoder=True gives the paper's.",
+    "groups": "release 32 for `rresm` (paper 16); 8 for `rresm_small`.",
+    "mca": "release form: instance norm, max pooling + per-axis Linear, no sigmoid before the concat, two "
+           "separate Mamba2 blocks (forward, backward) summed, sigmoid, split, sigmoid; no residual inside MCA.",
+    "mamba2_scan": "exact single-chunk SSD closed form in plain tensor ops instead of the CUDA/Triton kernels "
+                   "(identical maths; tested against the step-by-step recurrence).",
+    "regression": "`rresm`: full-resolution trilinear upsample + softmax over 192 (release); `rresm_small`: "
+                  "softmax at 1/4 then bilinear upsample of the disparity (16x less memory: 1 GB -> 63 MB of "
+                  "probabilities at 1024x1280).",
+    "hfdo": "Haar filters are fixed buffers (release: frozen parameters, hence its 30.6 k count); omega = 0.3.",
+    "loss": "each stage supervised on its own output (the release's in-place add put stage 2's loss on the "
+            "refined map).",
+    "pad_multiple": "32 (the encoder's stride); the release asks for multiples of 64.",
+    "lr": "1e-3 constant (release); the paper says 1e-4.",
+}
+
+
+def training_summary(log_csv: Path) -> dict:
+    with open(log_csv, newline="") as f:
+        rows = list(csv.DictReader(f))
+    val = [(int(r["step"]), float(r["val_epe"])) for r in rows if r.get("val_epe")]
+    return {
+        "steps_logged": len(rows),
+        "compute_seconds": round(sum(float(r["sec_per_step"]) for r in rows), 1),
+        "final_loss_mean_last_100": round(sum(float(r["loss"]) for r in rows[-100:]) / max(len(rows[-100:]), 1), 4),
+        "validation_epe_px": val,
+    }
+
+
+def build_card(ckpt_path: Path, onnx_path: Path, log_csv: Path | None, evals: dict[str, Path], note: str) -> dict:
+    ckpt = load_checkpoint(ckpt_path)
+    config = RRESMConfig.from_dict(ckpt["config"])
+    model = RRESM(config)
+    card = {
+        "model_name": "RRESM",
+        "config": config.to_dict(),
+        "parameters": {"total": sum(p.numel() for p in model.parameters()), "deployed": deployed_parameter_count(model)},
+        "training": {
+            "data": ckpt.get("training_data"),
+            "steps": ckpt.get("step"),
+            "batch": ckpt.get("batch"),
+            "crop": ckpt.get("crop"),
+            "machine": f"{platform.processor() or platform.machine()}, {platform.system()}",
+            **(training_summary(log_csv) if log_csv else {}),
+        },
+        "graph_contract": {
+            "inputs": "left, right: float32 [N, 3, H, W], RGB in [0, 1], H and W multiples of pad_multiple",
+            "output": "disparity: float32 [N, 1, H, W], pixels, left view",
+        },
+        "files": {p.name: {"sha256": file_sha256(p), "bytes": p.stat().st_size} for p in (onnx_path, ckpt_path)},
+        "metrics": {name: json.loads(Path(path).read_text()) for name, path in evals.items()},
+        "paper_vs_release": CHOICES,
+        "note": note,
+    }
+    return card
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True, type=Path)
+    p.add_argument("--onnx", required=True, type=Path)
+    p.add_argument("--log", type=Path, default=None)
+    p.add_argument("--eval", action="append", default=[], help="name=path/to/summary.json (rresm-eval output)")
+    p.add_argument("--note", default="")
+    p.add_argument("--out", required=True, type=Path)
+    args = p.parse_args(argv)
+    evals = dict(e.split("=", 1) for e in args.eval)
+    card = build_card(args.checkpoint, args.onnx, args.log, {k: Path(v) for k, v in evals.items()}, args.note)
+    args.out.write_text(json.dumps(card, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
