@@ -1,11 +1,14 @@
 """``rresm-infer LEFT RIGHT --calib cam.yaml``: depth maps for a stereo pair, two folders of pairs, or a video.
 
 Every SDK error and usage error ends the run with one line on stderr, ``rresm-infer: error: <message>``, and exit
-status 2; files are written whole or not at all.
+status 2; files are written whole or not at all. Anything else (a bug) is one ``internal error`` line and exit
+status 1; set RRESM_INFER_TRACEBACK=1 to see the traceback instead.
 """
 from __future__ import annotations
 
 import json
+import logging
+import os
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,6 +21,7 @@ from .formats import IMAGE_SUFFIXES
 
 PROG = "rresm-infer"
 EXIT_ERROR = 2
+EXIT_INTERNAL = 1
 
 Pair = tuple[str, "np.ndarray | Path", "np.ndarray | Path", str, str]  # stem, left, right, left name, right name
 
@@ -38,12 +42,19 @@ class _OneLineErrors(click.Command):
             _fail(str(e))
         except OSError as e:
             _fail(f"{e.filename}: {e.strerror}" if e.filename else str(e))
+        except ValueError as e:  # the API's argument checks (e.g. an option value it refuses)
+            _fail(str(e))
+        except Exception as e:
+            if os.environ.get("RRESM_INFER_TRACEBACK"):
+                raise
+            _fail(f"{type(e).__name__}: {e} (a bug; RRESM_INFER_TRACEBACK=1 shows where)", "internal error",
+                  EXIT_INTERNAL)
         sys.exit(rc if isinstance(rc, int) else 0)
 
 
-def _fail(message: str) -> None:
-    click.echo(f"{PROG}: error: {' '.join(message.split())}", err=True)
-    sys.exit(EXIT_ERROR)
+def _fail(message: str, label: str = "error", status: int = EXIT_ERROR) -> None:
+    click.echo(f"{PROG}: {label}: {' '.join(message.split())}", err=True)
+    sys.exit(status)
 
 
 def _images_in(folder: Path) -> list[Path]:
@@ -101,16 +112,22 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary on stdout (no progress bar).")
 @click.option("--save-rectified", is_flag=True, help="Also write the rectified pair.")
 @click.option("--ply", is_flag=True, help="Also write a coloured point cloud (.ply, mm).")
+@click.option("--no-alignment-check", is_flag=True,
+              help="Skip the check that the rectified rows line up (it warns when the calibration does not fit).")
 @click.option("--stacked", type=click.Choice(["vertical", "horizontal"]),
               help="LEFT is one video with both views per frame (vertical: left on top, as SCARED rgb.mp4).")
 def main(left, right, calib, output, model, provider, alpha, scale, focal_px, baseline_mm, as_json,
-         save_rectified, ply, stacked) -> None:
+         save_rectified, ply, no_alignment_check, stacked) -> None:
     """Depth in millimetres from a stereo endoscope pair: LEFT RIGHT images, folders of images, or videos."""
     from tqdm import tqdm
 
     from .estimator import DepthEstimator
     from .writers import summary, write_outputs
 
+    # Warnings are printed below (or put in the JSON); without a handler Python would print them a second time.
+    sdk_log = logging.getLogger("rresm_infer")
+    if not any(isinstance(h, logging.NullHandler) for h in sdk_log.handlers):
+        sdk_log.addHandler(logging.NullHandler())
     if (focal_px is None) != (baseline_mm is None):
         raise click.UsageError("give both --focal-px and --baseline-mm, or neither")
     if calib is not None and focal_px is not None:
@@ -118,7 +135,7 @@ def main(left, right, calib, output, model, provider, alpha, scale, focal_px, ba
     total, pairs = collect_pairs(left, right, stacked)
     estimator = DepthEstimator(
         model=model, calibration=calib, providers=provider, alpha=alpha, scale=scale,
-        focal_px=focal_px, baseline_mm=baseline_mm,
+        focal_px=focal_px, baseline_mm=baseline_mm, alignment_check=not no_alignment_check,
     )
     report = []
     progress = tqdm(pairs, total=total, unit="pair", file=sys.stderr, disable=as_json or total == 1)

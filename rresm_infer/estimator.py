@@ -6,6 +6,7 @@ caller never gets depth in made-up units.
 """
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Sequence
@@ -16,13 +17,16 @@ from typing import Mapping
 
 import numpy as np
 
+from .alignment import AlignmentCheck, check_alignment
 from .calibration import StereoCalibration
 from .depth import depth_from_disparity, points_from_disparity, q_matrix, valid_disparity
 from .errors import CalibrationError, ImageError, InferenceError
-from .images import check_color_order, convert_color_order, load_image
+from .images import check_color_order, convert_color_order, load_pair
 from .padding import pad_to_multiple, resize_disparity, resize_image, scaled_size, unpad
 from .rectification import StereoRectifier
 from .session import StereoSession, default_model_path
+
+log = logging.getLogger(__name__)
 
 ImageSource = str | Path | np.ndarray
 # Below this share of pixels with a depth the result is more likely a failure (wrong calibration, swapped
@@ -49,9 +53,10 @@ class StereoResult:
     focal_px: float | None
     baseline_mm: float | None
     providers: tuple[str, ...]
-    timings: Mapping[str, float]  # ms per stage: rectify, preprocess, inference, depth
+    timings: Mapping[str, float]  # ms per stage: rectify, alignment (when checked), preprocess, inference, depth
     warnings: tuple[str, ...]
     color_order: str = "BGR"
+    alignment: AlignmentCheck | None = None  # None when the estimator was built with alignment_check=False
     _rectifier: StereoRectifier | None = field(default=None, repr=False)
 
     def depth_original(self) -> np.ndarray | None:
@@ -79,7 +84,11 @@ class StereoResult:
 
 
 class DepthEstimator:
-    """Loads a model once; ``predict`` may be called from many threads at once on one estimator."""
+    """Loads a model once; ``predict`` may be called from many threads at once on one estimator.
+
+    ``alignment_check`` (default on, a few ms per pair) measures the vertical misalignment of the rectified pair
+    and adds a warning to the result (and the log) when the rows disagree: the calibration does not fit the images.
+    """
 
     def __init__(
         self,
@@ -94,7 +103,9 @@ class DepthEstimator:
         focal_px: float | None = None,
         baseline_mm: float | None = None,
         intra_op_threads: int | None = None,
+        alignment_check: bool = True,
     ) -> None:
+        self.alignment_check = bool(alignment_check)
         self.color_order = check_color_order(color_order)
         if not (0 < scale <= 1):
             raise ValueError(f"scale must be in (0, 1], got {scale}")
@@ -137,13 +148,7 @@ class DepthEstimator:
     def predict(self, left: ImageSource, right: ImageSource) -> StereoResult:
         timings: dict[str, float] = {}
         warnings: list[str] = []
-        left_img = load_image(left, self.color_order)
-        right_img = load_image(right, self.color_order)
-        if left_img.shape != right_img.shape:
-            (lh, lw), (rh, rw) = left_img.shape[:2], right_img.shape[:2]
-            raise ImageError(
-                f"left is {lw}x{lh} but right is {rw}x{rh}", right if not isinstance(right, np.ndarray) else None
-            )
+        left_img, right_img = load_pair(left, right, self.color_order)
         h, w = left_img.shape[:2]
         if self.calibration is not None and self.calibration.image_size not in (None, (w, h)):
             cw, ch = self.calibration.image_size
@@ -162,6 +167,17 @@ class DepthEstimator:
             left_r, right_r = left_img.copy(), right_img.copy()
         t1 = time.perf_counter()
         timings["rectify"] = (t1 - t0) * 1e3
+        window = rect.valid_left() if rect is not None else None
+        alignment: AlignmentCheck | None = None
+        if self.alignment_check:
+            alignment = check_alignment(left_r, right_r, window)
+            message = alignment.warning()
+            if message is not None:
+                warnings.append(message)
+                log.warning("%s: %s", left if not isinstance(left, np.ndarray) else "pair", message)
+            t1b = time.perf_counter()
+            timings["alignment"] = (t1b - t1) * 1e3
+            t1 = t1b
 
         net_size = scaled_size(w, h, self.scale)
         batch_l, pad = pad_to_multiple(self._to_network(left_r, net_size), self.session.pad_multiple)
@@ -182,7 +198,6 @@ class DepthEstimator:
         disparity = resize_disparity(net_disparity, (w, h))
         # max_disparity is in network pixels; at input resolution it grows with the same width ratio.
         max_disp = self.session.max_disparity * (w / net_size[0])
-        window = rect.valid_left() if rect is not None else None
         valid = valid_disparity(disparity, max_disp, window)
         depth, Q, focal, baseline = None, None, None, None
         if rect is not None:
@@ -218,6 +233,7 @@ class DepthEstimator:
             timings=MappingProxyType(timings),
             warnings=tuple(warnings),
             color_order=self.color_order,
+            alignment=alignment,
             _rectifier=rect,
         )
 

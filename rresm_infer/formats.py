@@ -20,13 +20,37 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 DISPARITY_SUFFIXES = (".png", ".pfm", ".npy", ".tiff", ".tif")
 
 
+def _new_file_mode() -> int:
+    """The mode open() would give a new file: 0o666 less the umask.
+
+    Linux reports the umask in /proc; elsewhere it can only be read by setting it, which is briefly visible to
+    other threads, so that is the fallback only.
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            umask = next(int(line.split()[1], 8) for line in f if line.startswith("Umask:"))
+    except (OSError, StopIteration, ValueError, IndexError):
+        umask = os.umask(0o022)
+        os.umask(umask)
+    return 0o666 & ~umask
+
+
 def atomic_write(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to a temporary name beside ``path``, then rename: a reader never sees half a file."""
+    """Write ``data`` to a temporary name beside ``path``, then rename: a reader never sees half a file.
+
+    mkstemp creates the file 0600; it gets the usual umask-respecting mode before the rename, so outputs are as
+    readable as any other file the user writes.
+    """
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+            f.flush()
+            if hasattr(os, "fchmod"):
+                os.fchmod(f.fileno(), _new_file_mode())
+            else:
+                os.chmod(tmp, _new_file_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -101,7 +125,10 @@ def read_disparity(path: str | Path) -> np.ndarray:
     if suffix == ".pfm":
         d = read_pfm(path)
     elif suffix == ".npy":
-        d = np.load(path, allow_pickle=False).astype(np.float32)
+        try:
+            d = np.load(path, allow_pickle=False).astype(np.float32)
+        except (OSError, ValueError, TypeError) as e:  # incl. object arrays, which only a pickle could load
+            raise ImageError(f"not a readable numeric .npy file ({e})", path) from None
     elif suffix in (".tif", ".tiff"):
         d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if d is None:

@@ -14,6 +14,25 @@ from .calibration import StereoCalibration
 from .errors import CalibrationError, ImageError
 
 
+# A real camera's principal point lies near the image centre; outside the middle half of the image in either axis
+# the calibration was made at another resolution (a half-size video against a full-size calibration: cx/w ~ 0.93).
+_PRINCIPAL_POINT_RANGE = (0.25, 0.75)
+
+
+def _check_principal_point(calibration: StereoCalibration, width: int, height: int) -> None:
+    lo, hi = _PRINCIPAL_POINT_RANGE
+    for name in ("K1", "K2"):
+        K = getattr(calibration, name)
+        fx, fy = K[0, 2] / width, K[1, 2] / height
+        if not (lo <= fx <= hi and lo <= fy <= hi):
+            raise ImageError(
+                f"images are {width}x{height} but the calibration's {name} principal point "
+                f"({K[0, 2]:.0f}, {K[1, 2]:.0f}) lies at ({fx:.0%}, {fy:.0%}) of them: the calibration is for "
+                "another image size",
+                calibration.source,
+            )
+
+
 class StereoRectifier:
     """Rectifies pairs of one image size. ``alpha`` is stereoRectify's: -1 default scaling, 0 crop, 1 keep all."""
 
@@ -26,6 +45,7 @@ class StereoRectifier:
             raise ImageError(
                 f"images are {width}x{height} but the calibration was made for {cw}x{ch}", calibration.source
             )
+        _check_principal_point(calibration, width, height)
         self.calibration = calibration
         self.image_size = (width, height)
         self.alpha = float(alpha)

@@ -134,4 +134,5 @@ def summary(result: StereoResult) -> dict:
         "timings_ms": {k: round(v, 3) for k, v in result.timings.items()},
         "providers": list(result.providers),
         "warnings": list(result.warnings),
+        "alignment": None if result.alignment is None else result.alignment.as_dict(),
     }

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from rresm_infer.errors import ImageError
-from rresm_infer.images import convert_color_order, load_image
+from rresm_infer.images import convert_color_order, load_image, load_pair
 
 
 @pytest.fixture
@@ -27,14 +27,31 @@ def test_grey_rgba_16bit(tmp_path, bgr):
     assert out.shape == (6, 8, 3)
     np.testing.assert_array_equal(out[..., 1], grey)
 
-    rgba = np.dstack([bgr, np.full((6, 8), 7, np.uint8)])
+    rgba = np.dstack([bgr, np.full((6, 8), 255, np.uint8)])  # opaque, like SCARED's raw frames
     cv2.imwrite(str(tmp_path / "a.png"), rgba)
     np.testing.assert_array_equal(load_image(tmp_path / "a.png"), bgr)
+    rgba[2, 3, 3] = 254  # one pixel not quite opaque: its colour is undefined, the image refused
+    with pytest.raises(ImageError, match="transparent"):
+        load_image(rgba)
 
     sixteen = np.zeros((6, 8, 3), np.uint16)
     sixteen[..., 0], sixteen[..., 1], sixteen[..., 2] = 65535, 257 * 100, 128
     cv2.imwrite(str(tmp_path / "s.png"), sixteen)
     np.testing.assert_array_equal(load_image(tmp_path / "s.png")[0, 0], [255, 100, 0])
+    with pytest.raises(ImageError, match="10/12-bit"):
+        load_image(np.full((6, 8), 4095, np.uint16))
+    np.testing.assert_array_equal(load_image(np.full((6, 8), 4096, np.uint16)), 16)  # 4096 * 255 / 65535 = 15.9
+
+
+def test_pair_must_match_in_size_and_kind(bgr):
+    left, right = load_pair(bgr, bgr)
+    np.testing.assert_array_equal(left, right)
+    with pytest.raises(ImageError, match="left is 8x6 but right is 8x5"):
+        load_pair(bgr, bgr[:5])
+    with pytest.raises(ImageError, match="left is 8-bit colour but right is 8-bit greyscale"):
+        load_pair(bgr, bgr[..., 0])
+    with pytest.raises(ImageError, match="left is 16-bit colour but right is 8-bit colour"):
+        load_pair(bgr.astype(np.uint16) * 257, bgr)
 
 
 def test_palette_png(tmp_path):

@@ -92,6 +92,18 @@ def test_size_mismatch_with_calibration(toy_calibration):
         rect.rectify(np.zeros((48, 65, 3), np.uint8), np.zeros((48, 65, 3), np.uint8))
 
 
+@pytest.mark.parametrize("size", [(32, 24), (128, 96), (64, 24)])
+def test_size_mismatch_without_recorded_size_is_caught_by_the_principal_point(toy_calibration, size):
+    """The SCARED yaml records no image size; a half- or double-size video must still not be rectified with it."""
+    import dataclasses
+
+    unsized = dataclasses.replace(toy_calibration, image_size=None)
+    StereoRectifier(unsized, (64, 48))
+    with pytest.raises(ImageError, match="principal point .* another image size") as e:
+        StereoRectifier(unsized, size)
+    assert str(e.value).startswith("toy: ")
+
+
 def test_swapped_cameras_are_refused(toy_calibration):
     import dataclasses
 

@@ -100,3 +100,42 @@ def test_colour_bar_range_and_labels():
     assert near[2] > near[0] and far[0] > far[2]
     bar_text = pic[:, 100 + 28 :]
     assert (bar_text < 128).any()  # tick labels were drawn
+
+
+def test_atomic_write_mode_follows_the_umask(tmp_path):
+    """mkstemp makes 0600 files; outputs must get the mode any new file gets (0666 less the umask)."""
+    import os
+    import stat
+
+    from rresm_infer.formats import atomic_write
+
+    old = os.umask(0o027)
+    try:
+        atomic_write(tmp_path / "a.bin", b"x")
+        assert stat.S_IMODE((tmp_path / "a.bin").stat().st_mode) == 0o640
+        os.umask(0o022)
+        atomic_write(tmp_path / "b.bin", b"x")
+        with open(tmp_path / "ref.bin", "wb"):
+            pass
+        assert stat.S_IMODE((tmp_path / "b.bin").stat().st_mode) == 0o644
+        assert stat.S_IMODE((tmp_path / "b.bin").stat().st_mode) == stat.S_IMODE((tmp_path / "ref.bin").stat().st_mode)
+    finally:
+        os.umask(old)
+
+
+def test_atomic_write_failing_midway_leaves_the_old_file_and_no_temp(tmp_path, monkeypatch):
+    import os
+
+    from rresm_infer import formats
+
+    target = tmp_path / "depth.png"
+    target.write_bytes(b"old complete file")
+
+    def replace_fails(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(formats.os, "replace", replace_fails)
+    with pytest.raises(OSError):
+        formats.atomic_write(target, b"new" * 1000)
+    assert target.read_bytes() == b"old complete file"
+    assert sorted(os.listdir(tmp_path)) == ["depth.png"]

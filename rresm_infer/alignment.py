@@ -1,0 +1,119 @@
+"""A cheap check that a rectified pair really is rectified: matched features must lie on the same row.
+
+A calibration that does not fit the images (another camera, a re-assembled scope, a resized video) still rectifies
+without any error and the network still returns a smooth, plausible disparity map, but depth is wrong. The one
+symptom that survives is vertical misalignment, so we measure it: corners in the left image
+(``goodFeaturesToTrack``), tracked into the right one by pyramidal Lucas-Kanade, kept only if tracking back lands
+on the start (forward-backward check), on a grey copy scaled to at most ``max_width`` pixels wide for speed.
+
+The verdict is the median of |dy| over the kept tracks, in input pixels: rows that disagree by more than
+``threshold_px`` (2 px: a good SCARED calibration gives ~0.4 px, stereo matchers degrade visibly beyond ~1-2 px)
+mean the calibration does not fit. |dy| rather than dy, because a rotation error tilts the rows, which leaves the
+signed median near zero. Fewer than ``min_matches`` tracks (flat, dark or blurred frames) give no verdict.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+DEFAULT_THRESHOLD_PX = 2.0
+DEFAULT_MIN_MATCHES = 20
+DEFAULT_MAX_WIDTH = 320
+_MAX_CORNERS = 100
+_FORWARD_BACKWARD_PX = 0.5  # in the scaled image; a genuine track returns to within a fraction of a pixel
+_BORDER_PX = 7  # keep corners this far from the invalid (black) border, whose edge is a corner of its own
+_LK_WINDOW = (15, 15)
+_LK_LEVELS = 3  # 15 px window over 3 pyramid levels follows disparities up to ~100 scaled px
+_LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
+
+
+@dataclass(frozen=True)
+class AlignmentCheck:
+    """Vertical misalignment of a rectified pair, in input pixels; dy = y_left - y_right of matched features."""
+
+    median_abs_dy_px: float | None  # the verdict's measure; None with too few matches
+    median_dy_px: float | None  # signed: a constant offset shows here, a tilt only in the absolute value
+    matches: int
+    threshold_px: float = DEFAULT_THRESHOLD_PX
+    min_matches: int = DEFAULT_MIN_MATCHES
+
+    @property
+    def misaligned(self) -> bool | None:
+        """True: the calibration does not fit; False: rows agree; None: too few matches to tell."""
+        if self.median_abs_dy_px is None:
+            return None
+        return self.median_abs_dy_px > self.threshold_px
+
+    def warning(self) -> str | None:
+        if not self.misaligned:
+            return None
+        return (
+            f"rectified rows disagree: median |dy| {self.median_abs_dy_px:.1f} px (signed {self.median_dy_px:+.1f} px) "
+            f"over {self.matches} matched features, threshold {self.threshold_px:g} px; "
+            "the calibration does not fit these images, depth is unreliable"
+        )
+
+    def as_dict(self) -> dict[str, float | int | bool | None]:
+        return {
+            "median_abs_dy_px": _rounded(self.median_abs_dy_px),
+            "median_dy_px": _rounded(self.median_dy_px),
+            "matches": self.matches,
+            "threshold_px": self.threshold_px,
+            "misaligned": self.misaligned,
+        }
+
+
+def _rounded(v: float | None) -> float | None:
+    return None if v is None else round(v, 3)
+
+
+def _grey(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    # Channel order does not matter for tracking; the BGR weights are fine for RGB input too.
+    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+    return grey if grey.shape[::-1] == size else cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
+
+
+def check_alignment(
+    left: np.ndarray,
+    right: np.ndarray,
+    valid: np.ndarray | None = None,
+    *,
+    threshold_px: float = DEFAULT_THRESHOLD_PX,
+    min_matches: int = DEFAULT_MIN_MATCHES,
+    max_width: int = DEFAULT_MAX_WIDTH,
+) -> AlignmentCheck:
+    """Measure vertical misalignment of a rectified uint8 pair; ``valid`` marks left pixels with image content."""
+    h, w = left.shape[:2]
+    scale = min(1.0, max_width / w)
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    grey_l, grey_r = _grey(left, size), _grey(right, size)
+    mask = np.full(size[::-1], 255, np.uint8) if valid is None else valid.astype(np.uint8) * 255
+    if mask.shape[::-1] != size:
+        mask = cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST)
+    mask = cv2.erode(mask, np.ones((2 * _BORDER_PX + 1,) * 2, np.uint8), borderValue=0)
+
+    none = AlignmentCheck(None, None, 0, threshold_px, min_matches)
+    start = cv2.goodFeaturesToTrack(grey_l, _MAX_CORNERS, qualityLevel=0.01, minDistance=8, mask=mask, blockSize=7)
+    if start is None or len(start) < min_matches:
+        return none
+    ahead, ok_ahead, _ = cv2.calcOpticalFlowPyrLK(
+        grey_l, grey_r, start, None, winSize=_LK_WINDOW, maxLevel=_LK_LEVELS, criteria=_LK_CRITERIA
+    )
+    back, ok_back, _ = cv2.calcOpticalFlowPyrLK(
+        grey_r, grey_l, ahead, None, winSize=_LK_WINDOW, maxLevel=_LK_LEVELS, criteria=_LK_CRITERIA
+    )
+    start, ahead, back = (p.reshape(-1, 2) for p in (start, ahead, back))
+    kept = (
+        (ok_ahead.ravel() == 1)
+        & (ok_back.ravel() == 1)
+        & (np.linalg.norm(back - start, axis=1) < _FORWARD_BACKWARD_PX)
+    )
+    matches = int(kept.sum())
+    if matches < min_matches:
+        return AlignmentCheck(None, None, matches, threshold_px, min_matches)
+    dy = (start[kept, 1] - ahead[kept, 1]) / scale
+    return AlignmentCheck(
+        float(np.median(np.abs(dy))), float(np.median(dy)), matches, threshold_px, min_matches
+    )
