@@ -1,0 +1,432 @@
+"""rresm-bench: per-pair latency by stage, peak memory, FLOPs and achieved GFLOP/s of every available CPU path.
+
+    rresm-bench [--model M.onnx] [--checkpoint C.pt] [--int8 M.int8.onnx] [--quick] [--json out.json]
+
+Paths (rows), each through the same SDK pipeline (rectify -> pre-process -> inference -> depth):
+  ort-fp32          the model on onnxruntime's CPU provider, intra-op threads = physical cores
+  ort-fp32-subpixel the same weights after ``rresm_infer.optimize`` (3-D ConvTranspose as sub-pixel Convs)
+  ort-int8          a model written by ``rresm_infer.quantize`` (only with --int8; never chosen silently)
+  torch-fp32        PyTorch eager on the same weights (only where torch imports and the weights are known:
+                    --checkpoint, or the random-weight graph this command exports itself when no model exists)
+  sgbm              OpenCV StereoSGBM 3-way, 192 disparities (classical reference; no network pre-processing)
+
+Method: all rows of one size are built first and warmed up, then timed round-robin (the starting row rotates each
+round), so that drift from other load on a shared machine hits every row alike; the numpy 2048^2 sgemm GFLOP/s
+is measured once per round in the same loop, so "fraction of matmul" compares like with like. Peak resident
+memory comes from a fresh subprocess per row and size (VmHWM, i.e. peak RSS, after building and one pair), so rows do not
+inherit each other's allocations. FLOPs: 2 x multiply-adds of Conv/ConvTranspose/MatMul/Gemm counted on the ONNX
+graph at the padded size (``rresm_infer.flops``).
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import click
+import cv2
+import numpy as np
+
+STAGES = ("rectify", "preprocess", "inference", "depth", "other")
+FULL_SIZES = ((512, 640), (1024, 1280))  # (height, width)
+QUICK_SIZES = ((256, 320),)
+MATMUL_N = 2048
+
+
+@dataclass(frozen=True)
+class RowSpec:
+    """Everything a (sub)process needs to rebuild one row: plain data, so it crosses a process boundary as JSON."""
+
+    name: str
+    kind: str  # "onnx" | "torch" | "sgbm"
+    model: str | None = None  # ONNX file (onnx rows; torch rows use it for the graph contract)
+    checkpoint: str | None = None  # torch rows: .pt with {config, state_dict}
+    threads: int = 1
+
+
+# ---------------------------------------------------------------------------------------------------- machine
+
+
+def physical_cores() -> int:
+    """Physical cores (hyper-threads share one core's FMA units, so more threads than cores only add contention)."""
+    try:
+        pairs = set()
+        for cpu in Path("/sys/devices/system/cpu").glob("cpu[0-9]*/topology"):
+            pairs.add(((cpu / "physical_package_id").read_text().strip(), (cpu / "core_id").read_text().strip()))
+        if pairs:
+            return len(pairs)
+    except OSError:
+        pass
+    return os.cpu_count() or 1
+
+
+def machine_info() -> dict:
+    import onnxruntime as ort
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    flags = ""
+    try:
+        flags = next(l for l in Path("/proc/cpuinfo").read_text().splitlines() if l.startswith("flags"))
+    except (OSError, StopIteration):
+        pass
+    info = {
+        "cpu": cpu, "logical_cpus": os.cpu_count(), "physical_cores": physical_cores(),
+        "isa": [f for f in ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_int8") if f" {f}" in flags],
+        "platform": platform.platform(), "python": platform.python_version(), "numpy": np.__version__,
+        "onnxruntime": ort.__version__, "opencv": cv2.__version__, "torch": _torch_version(),
+    }
+    try:
+        info["load_average"] = list(os.getloadavg())
+    except OSError:
+        pass
+    return info
+
+
+def _torch_version() -> str | None:
+    try:
+        import torch
+
+        return str(torch.__version__)
+    except ImportError:
+        return None
+
+
+def matmul_gflops(n: int = MATMUL_N) -> float:
+    """One fp32 n x n x n sgemm through numpy's BLAS, in GFLOP/s (the machine's practical fp32 peak)."""
+    rng = np.random.default_rng(0)
+    a, b = rng.random((n, n), dtype=np.float32), rng.random((n, n), dtype=np.float32)
+    a @ b  # first call pays for thread start-up and page faults
+    t0 = time.perf_counter()
+    a @ b
+    return 2 * n**3 / (time.perf_counter() - t0) / 1e9
+
+
+# ---------------------------------------------------------------------------------------------------- inputs
+
+
+def bench_calibration(width: int, height: int):
+    """A plausible stereo endoscope calibration for this size (f = 0.8 w, 4.2 mm baseline, slight distortion)."""
+    from .calibration import StereoCalibration
+
+    f = 0.8 * width
+    K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
+    R, _ = cv2.Rodrigues(np.array([0.002, -0.003, 0.001]))
+    return StereoCalibration(
+        K1=K, D1=np.array([-0.05, 0.01, 0, 0, 0]), K2=K.copy(), D2=np.array([-0.04, 0.01, 0, 0, 0]),
+        R=R, T=np.array([-4.2, 0.02, 0.01]), image_size=(width, height), source="benchmark",
+    )
+
+
+def bench_pair(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """BGR uint8 pair: SCARED's raw ds1 kf1 frames resized when ../shared/data is there, else a shifted texture.
+
+    Network latency does not depend on content; SGBM's does a little, so real tissue is used where available.
+    """
+    folder = Path(__file__).resolve().parents[2] / "shared" / "data" / "scared_d1k1_raw_rectified" / "raw"
+    images = [cv2.imread(str(folder / f"{s}_Image.png")) for s in ("Left", "Right")]
+    if all(i is not None for i in images):
+        return tuple(cv2.resize(i, (width, height), interpolation=cv2.INTER_AREA) for i in images)  # type: ignore
+    rng = np.random.default_rng(0)
+    tex = cv2.GaussianBlur(rng.integers(0, 255, (height, width + 32, 3), dtype=np.uint8), (5, 5), 0)
+    return np.ascontiguousarray(tex[:, 16 : 16 + width]), np.ascontiguousarray(tex[:, :width])
+
+
+# ---------------------------------------------------------------------------------------------------- paths
+
+
+class _TorchSession:
+    """Stands in for StereoSession inside DepthEstimator: the same run() contract, computed by PyTorch eager."""
+
+    def __init__(self, checkpoint: str, like, threads: int) -> None:
+        import torch
+
+        from export.train import build_model, load_checkpoint  # repo-only: torch rows need the training code
+
+        torch.set_num_threads(threads)
+        self._torch = torch
+        self._model = build_model(load_checkpoint(checkpoint)).eval()
+        self.pad_multiple, self.max_disparity = like.pad_multiple, like.max_disparity
+        self.providers = (f"torch-{torch.__version__}-cpu",)
+
+    def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        with self._torch.inference_mode():
+            return self._model(self._torch.from_numpy(left), self._torch.from_numpy(right)).numpy()
+
+
+def build_path(spec: RowSpec, width: int, height: int) -> Callable[[np.ndarray, np.ndarray], dict[str, float]]:
+    """A callable pair -> {stage: ms} (stages of STAGES, "other" excluded; the caller measures the total)."""
+    calibration = bench_calibration(width, height)
+    if spec.kind == "sgbm":
+        return _sgbm_path(calibration, width, height)
+    from .estimator import DepthEstimator
+
+    est = DepthEstimator(spec.model, calibration, providers="cpu", intra_op_threads=spec.threads)
+    if spec.kind == "torch":
+        # DepthEstimator has no session argument; swapping its session keeps every other stage the SDK's own.
+        est.session = _TorchSession(str(spec.checkpoint), est.session, spec.threads)  # type: ignore[assignment]
+
+    def run(left: np.ndarray, right: np.ndarray) -> dict[str, float]:
+        return dict(est.predict(left, right).timings)
+
+    return run
+
+
+def _sgbm_path(calibration, width: int, height: int) -> Callable[[np.ndarray, np.ndarray], dict[str, float]]:
+    from .baseline import SGBMConfig, sgbm_disparity
+    from .depth import depth_from_disparity, valid_disparity
+    from .rectification import StereoRectifier
+
+    rect = StereoRectifier(calibration, (width, height))
+    config = SGBMConfig(num_disparities=192)
+
+    def run(left: np.ndarray, right: np.ndarray) -> dict[str, float]:
+        t0 = time.perf_counter()
+        left_r, right_r = rect.rectify(left, right)
+        t1 = time.perf_counter()
+        disparity = sgbm_disparity(left_r, right_r, config)
+        t2 = time.perf_counter()
+        valid = valid_disparity(disparity, config.num_disparities, rect.valid_left())
+        depth_from_disparity(disparity, rect.focal_px, rect.baseline_mm, valid)
+        t3 = time.perf_counter()
+        return {"rectify": (t1 - t0) * 1e3, "preprocess": 0.0, "inference": (t2 - t1) * 1e3, "depth": (t3 - t2) * 1e3}
+
+    return run
+
+
+def timed(path: Callable[[np.ndarray, np.ndarray], dict[str, float]], left: np.ndarray, right: np.ndarray) -> dict[str, float]:
+    """One pair: the path's stage times plus "other" (what the pipeline spends outside them) and "total"."""
+    t0 = time.perf_counter()
+    stages = path(left, right)
+    total = (time.perf_counter() - t0) * 1e3
+    out = {s: float(stages.get(s, 0.0)) for s in STAGES if s != "other"}
+    out["other"] = max(0.0, total - sum(out.values()))
+    out["total"] = total
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------- memory
+
+
+def peak_memory_mb(spec: RowSpec, width: int, height: int) -> float | None:
+    """Peak RSS (MB) of a fresh process that builds the row, warms it up and runs one pair; None if it failed."""
+    cmd = [sys.executable, "-m", "rresm_infer.benchmark", "--probe", json.dumps(asdict(spec)), f"{height}x{width}"]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH")]))}
+    try:
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=1800, env=env, check=True)
+        return float(json.loads(done.stdout.strip().splitlines()[-1])["peak_rss_mb"])
+    except subprocess.CalledProcessError as e:
+        print(f"memory probe for {spec.name} failed: {(e.stderr or '').strip().splitlines()[-1:]}", file=sys.stderr)
+    except (subprocess.SubprocessError, ValueError, KeyError, IndexError) as e:
+        print(f"memory probe for {spec.name} failed: {e}", file=sys.stderr)
+    return None
+
+
+def _probe(spec_json: str, size: str) -> None:
+    spec = RowSpec(**json.loads(spec_json))
+    h, w = (int(v) for v in size.split("x"))
+    left, right = bench_pair(w, h)
+    timed(build_path(spec, w, h), left, right)
+    print(json.dumps({"peak_rss_mb": _peak_rss_mb()}))
+
+
+def _peak_rss_mb() -> float:
+    """This process's peak resident set, MB.
+
+    VmHWM first: ru_maxrss survives execve on Linux, so a child forked from a big benchmark process would report
+    the parent's peak, not its own. ru_maxrss (KiB on Linux, bytes on macOS) where /proc is absent.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024
+
+
+# ---------------------------------------------------------------------------------------------------- statistics
+
+
+def summary(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values, dtype=np.float64)
+    q1, med, q3 = np.percentile(a, [25, 50, 75])
+    return {"median": float(med), "q1": float(q1), "q3": float(q3), "min": float(a.min()), "max": float(a.max()), "n": int(a.size)}
+
+
+# ---------------------------------------------------------------------------------------------------- rows
+
+
+def available_rows(model: Path, checkpoint: Path | None, int8: Path | None, workdir: Path, threads: int) -> list[RowSpec]:
+    from .optimize import optimize_file
+
+    rows = [RowSpec("ort-fp32", "onnx", str(model), threads=threads)]
+    subpixel = workdir / f"{model.stem}.subpixel.onnx"
+    if optimize_file(model, subpixel):
+        rows.append(RowSpec("ort-fp32-subpixel", "onnx", str(subpixel), threads=threads))
+    if int8 is not None:
+        rows.append(RowSpec("ort-int8", "onnx", str(int8), threads=threads))
+    if checkpoint is not None and _torch_version() is not None:
+        rows.append(RowSpec("torch-fp32", "torch", str(model), str(checkpoint), threads=threads))
+    rows.append(RowSpec("sgbm", "sgbm"))
+    return rows
+
+
+def random_weight_model(config: str, workdir: Path) -> tuple[Path, Path]:
+    """Export a seeded random-weight graph of ``config`` (needs torch and the repo's export package)."""
+    import torch
+
+    from export.config import get_config
+    from export.export_onnx import export_model
+    from export.rresm import RRESM
+
+    torch.manual_seed(0)
+    model = RRESM(get_config(config)).eval()
+    ckpt, onnx_path = workdir / f"{config}.random.pt", workdir / f"{config}.random.onnx"
+    torch.save({"config": model.config.to_dict(), "state_dict": model.state_dict()}, ckpt)
+    meta = {"model_name": "RRESM", "model_version": "random", "config": config, "max_disparity": str(model.config.max_disparity),
+            "pad_multiple": str(model.config.pad_multiple), "input_color_order": "RGB", "input_range": "0..1",
+            "training_data": "none (random weights)"}
+    export_model(model, onnx_path, meta)
+    return onnx_path, ckpt
+
+
+def run_benchmark(
+    rows: list[RowSpec], sizes: tuple[tuple[int, int], ...], repeats: int, warmup: int, memory: bool,
+    log: Callable[[str], None] = lambda s: None,
+) -> dict:
+    from .flops import count_flops
+
+    results, matmul = [], []
+    for h, w in sizes:
+        left, right = bench_pair(w, h)
+        paths = {}
+        for spec in rows:
+            log(f"{h}x{w}: building {spec.name}")
+            paths[spec.name] = build_path(spec, w, h)
+            for _ in range(warmup):
+                timed(paths[spec.name], left, right)
+        samples: dict[str, list[dict[str, float]]] = {s.name: [] for s in rows}
+        names = list(paths)
+        for r in range(repeats):
+            for name in names[r % len(names):] + names[: r % len(names)]:
+                samples[name].append(timed(paths[name], left, right))
+            matmul.append(matmul_gflops())
+            log(f"{h}x{w}: round {r + 1}/{repeats}")
+        del paths
+        ph, pw = -(-h // 32) * 32, -(-w // 32) * 32
+        flops_cache: dict[str, int] = {}
+        for spec in rows:
+            stats = {k: summary([s[k] for s in samples[spec.name]]) for k in (*STAGES, "total")}
+            flops = None
+            if spec.kind != "sgbm" and spec.model:
+                flops = flops_cache.setdefault(spec.model, count_flops(spec.model, ph, pw)["total"])
+            row = {"size": [h, w], "path": spec.name, "stages_ms": {k: stats[k] for k in STAGES}, "total_ms": stats["total"],
+                   "flops": flops, "gflops_per_s": flops / stats["inference"]["median"] / 1e6 if flops else None,
+                   "peak_rss_mb": peak_memory_mb(spec, w, h) if memory else None}
+            results.append(row)
+    mm = summary(matmul)
+    for row in results:
+        base = next(r for r in results if r["size"] == row["size"] and r["path"] == rows[0].name)
+        row["speedup_vs_" + rows[0].name] = base["total_ms"]["median"] / row["total_ms"]["median"]
+        row["inference_speedup_vs_" + rows[0].name] = base["stages_ms"]["inference"]["median"] / row["stages_ms"]["inference"]["median"]
+        row["fraction_of_matmul"] = row["gflops_per_s"] / mm["median"] if row["gflops_per_s"] else None
+        pre_post = sum(row["stages_ms"][k]["median"] for k in ("rectify", "preprocess", "depth", "other"))
+        row["pre_post_fraction"] = pre_post / row["total_ms"]["median"]
+    return {"matmul_gflops": mm, "results": results}
+
+
+def format_table(report: dict) -> str:
+    base = report["settings"]["baseline"]
+    head = (f"{'size':>10} {'path':<18} {'total ms':>15} {'rectify':>8} {'pre':>7} {'infer':>9} {'depth':>7} {'other':>6}"
+            f" {'x base':>6} {'GFLOP':>7} {'GFLOP/s':>8} {'%mm':>5} {'peak MB':>8}")
+    lines = [head, "-" * len(head)]
+    for r in report["results"]:
+        s, t = r["stages_ms"], r["total_ms"]
+        fl = f"{r['flops'] / 1e9:7.1f}" if r["flops"] else f"{'-':>7}"
+        gs = f"{r['gflops_per_s']:8.1f}" if r["gflops_per_s"] else f"{'-':>8}"
+        fr = f"{100 * r['fraction_of_matmul']:4.0f}%" if r["fraction_of_matmul"] else f"{'-':>5}"
+        mem = f"{r['peak_rss_mb']:8.0f}" if r["peak_rss_mb"] else f"{'-':>8}"
+        lines.append(
+            f"{r['size'][0]:>4}x{r['size'][1]:<5} {r['path']:<18} {t['median']:7.1f} [{t['min']:.0f}-{t['max']:.0f}]".ljust(45)
+            + f" {s['rectify']['median']:8.1f} {s['preprocess']['median']:7.1f} {s['inference']['median']:9.1f}"
+            f" {s['depth']['median']:7.1f} {s['other']['median']:6.1f} {r['speedup_vs_' + base]:6.2f} {fl} {gs} {fr} {mem}"
+        )
+    mm = report["matmul_gflops"]
+    lines.append(f"numpy fp32 sgemm {MATMUL_N}^3: {mm['median']:.0f} GFLOP/s median [{mm['min']:.0f}-{mm['max']:.0f}], "
+                 f"{report['machine']['cpu']}, {report['machine']['physical_cores']} physical cores")
+    return "\n".join(lines)
+
+
+def _size(text: str) -> tuple[tuple[int, int], ...]:
+    try:
+        return tuple(tuple(int(v) for v in s.lower().split("x")) for s in text.split(","))  # type: ignore[misc]
+    except ValueError:
+        raise click.BadParameter(f"sizes are HxW[,HxW...], got {text!r}") from None
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]}, help=__doc__)
+@click.option("--model", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="ONNX model (default: the installed default model, else a random-weight --config graph).")
+@click.option("--checkpoint", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="The .pt the model was exported from: enables the torch-fp32 row.")
+@click.option("--int8", "int8", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="An int8 model from rresm_infer.quantize: adds the ort-int8 row.")
+@click.option("--config", default="rresm_small", show_default=True, help="Config of the random-weight graph.")
+@click.option("--sizes", callback=lambda c, p, v: _size(v) if v else None, help="HxW[,HxW...] (default 512x640,1024x1280).")
+@click.option("--repeats", type=int, default=None, help="Timed pairs per row and size (default 7, quick 3).")
+@click.option("--warmup", type=int, default=1, show_default=True, help="Untimed pairs per row after the warm-up run.")
+@click.option("--threads", type=int, default=None, help="Intra-op threads (default: physical cores).")
+@click.option("--no-memory", is_flag=True, help="Skip the per-row subprocesses that measure peak memory.")
+@click.option("--quick", is_flag=True, help="CI-sized: 256x320 only, 3 repeats.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=Path("benchmark.json"),
+              show_default=True)
+@click.option("--probe", nargs=2, hidden=True)
+def main(model, checkpoint, int8, config, sizes, repeats, warmup, threads, no_memory, quick, json_path, probe) -> None:
+    if probe:
+        _probe(*probe)
+        return
+    sizes = sizes or (QUICK_SIZES if quick else FULL_SIZES)
+    repeats = repeats or (3 if quick else 7)
+    threads = threads or physical_cores()
+    with tempfile.TemporaryDirectory(prefix="rresm-bench-") as tmp:
+        workdir = Path(tmp)
+        weights = "given"
+        if model is None:
+            from .errors import ModelError
+            from .session import default_model_path
+
+            try:
+                model, weights = default_model_path(), "default model"
+            except ModelError:
+                if _torch_version() is None:
+                    raise click.UsageError("no default model is installed and torch is absent: pass --model") from None
+                model, checkpoint = random_weight_model(config, workdir)
+                weights = f"random ({config}, seed 0)"
+        rows = available_rows(model, checkpoint, int8, workdir, threads)
+        report = {"machine": machine_info(),
+                  "settings": {"sizes": [list(s) for s in sizes], "repeats": repeats, "warmup": warmup, "threads": threads,
+                               "baseline": rows[0].name, "model": str(model), "weights": weights}}
+        report.update(run_benchmark(rows, sizes, repeats, warmup, not no_memory, lambda s: click.echo(s, err=True)))
+    json_path.write_text(json.dumps(report, indent=2))
+    click.echo(format_table(report))
+    click.echo(f"wrote {json_path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,68 @@
+"""rresm-bench end to end at toy sizes: JSON structure, stage times adding up, FLOP counting on a known graph."""
+import json
+
+import numpy as np
+import onnx
+import pytest
+from click.testing import CliRunner
+from onnx import TensorProto, helper
+
+from rresm_infer.benchmark import STAGES, main
+from rresm_infer.flops import count_flops
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    pytest.importorskip("torch")  # the command exports a random-weight rresm_small graph (and times it in torch)
+    out = tmp_path_factory.mktemp("bench") / "bench.json"
+    result = CliRunner().invoke(main, ["--sizes", "64x96,96x128", "--repeats", "2", "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    return json.loads(out.read_text()), result.output
+
+
+def test_json_structure(report):
+    data, _ = report
+    assert {"machine", "settings", "matmul_gflops", "results"} <= data.keys()
+    assert data["matmul_gflops"]["median"] > 0 and data["machine"]["physical_cores"] >= 1
+    paths = {r["path"] for r in data["results"]}
+    assert {"ort-fp32", "ort-fp32-subpixel", "torch-fp32", "sgbm"} <= paths
+    assert {tuple(r["size"]) for r in data["results"]} == {(64, 96), (96, 128)}
+    for r in data["results"]:
+        assert set(r["stages_ms"]) == set(STAGES)
+        assert r["total_ms"]["n"] == 2 and r["total_ms"]["min"] <= r["total_ms"]["median"] <= r["total_ms"]["max"]
+        assert r["peak_rss_mb"] is not None and r["peak_rss_mb"] > 10
+        if r["path"] == "sgbm":
+            assert r["flops"] is None
+        else:
+            assert r["flops"] > 1e8 and r["gflops_per_s"] > 0 and 0 < r["fraction_of_matmul"]
+    # Same weights, same graph arithmetic: every network row of a size counts the same FLOPs.
+    for size in ((64, 96), (96, 128)):
+        assert len({r["flops"] for r in data["results"] if tuple(r["size"]) == size and r["flops"]}) == 1
+
+
+def test_stage_times_sum_to_total(report):
+    data, _ = report
+    for r in data["results"]:
+        # "other" is defined as the remainder, so check it stays a remainder and not where the time goes.
+        for run_total, parts in [(r["total_ms"]["median"], sum(r["stages_ms"][s]["median"] for s in STAGES))]:
+            assert parts == pytest.approx(run_total, rel=0.15, abs=2.0)
+        assert r["stages_ms"]["other"]["median"] <= max(2.0, 0.1 * r["total_ms"]["median"])
+
+
+def test_table_printed(report):
+    _, output = report
+    assert "ort-fp32" in output and "GFLOP/s" in output and "sgemm" in output
+
+
+def test_flops_of_a_known_graph(tmp_path):
+    # Conv 3 -> 8, k3, on 1x3xHxW "same" padding: 2 * 8 * H * W * 3 * 9; then MatMul [H*W... ] kept simple.
+    w = helper.make_tensor("w", TensorProto.FLOAT, [8, 3, 3, 3], np.zeros(8 * 27, np.float32))
+    m = helper.make_tensor("m", TensorProto.FLOAT, [16, 4], np.zeros(64, np.float32))
+    nodes = [helper.make_node("Conv", ["x", "w"], ["y"], pads=[1, 1, 1, 1]), helper.make_node("MatMul", ["y", "m"], ["z"])]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["N", 3, "H", "W"])],
+                              [helper.make_tensor_value_info("z", TensorProto.FLOAT, None)], [w, m])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    result = count_flops(model, 10, 16)
+    assert result["by_op"]["Conv"] == 2 * 8 * 10 * 16 * 27
+    assert result["by_op"]["MatMul"] == 2 * 8 * 10 * 4 * 16
+    assert result["unresolved"] == []
