@@ -6,7 +6,7 @@ Why: onnxruntime's 3-D ``ConvTranspose`` goes through a generic col2im and runs 
 Xeon, about a tenth of its 3-D ``Conv``; the hourglass's last up-sampling (conv6) alone took ~30 % of a
 ``rresm_small`` pair at 512x640. A stride-2 transposed convolution is exactly 2^n ordinary convolutions with
 sub-kernels (one per output parity, "sub-pixel" decomposition) whose outputs interleave; the rewrite emits those
-convolutions, a Concat, and one Reshape-Transpose-Reshape. Same multiply-adds, same weights, only the summation
+convolutions, a Concat, a block Transpose and a DepthToSpace. Same multiply-adds, same weights, only the summation
 order differs (differences are float rounding, ~1e-6 relative).
 
 Only numpy and onnx are needed (no torch); the runtime never rewrites a graph on its own: a user runs this once and
@@ -48,6 +48,8 @@ def _decomposable(node: onnx.NodeProto, weight: np.ndarray) -> bool:
         return False
     if a.get("auto_pad", b"NOTSET") not in (b"NOTSET", "NOTSET") or pads[:nd] != pads[nd:]:
         return False
+    if nd < 2 or strides[-1] != strides[-2]:  # DepthToSpace interleaves the last two axes with one block size
+        return False
     for k, s, p, op in zip(weight.shape[2:], strides, pads[:nd], out_pad):
         # Output length s * (n - 1) - 2p + k + op must be s * n, so every parity has n outputs.
         if s < 2 or k - 2 * p + op != s:
@@ -83,27 +85,36 @@ def _subpixel_nodes(node: onnx.NodeProto, weight: np.ndarray, bias: str | None, 
         inputs = [x, name] + ([bias] if bias else [])
         nodes.append(helper.make_node("Conv", inputs, [out], name=out, kernel_shape=size, pads=begin + end))
         parts.append(out)
-    # [N, prod(s) * Cout, *n] -> [N, s_1 .. s_nd, Cout, *n] -> [N, Cout, n_1, s_1, ..., n_nd, s_nd] -> [N, Cout, s*n]
-    const = lambda n, v: inits.append(numpy_helper.from_array(np.asarray(v, dtype=np.int64), f"{prefix}_{n}"))  # noqa: E731
-    const("mid", [*strides, cout])
+    # Interleave [N, prod(s) * Cout, *n] into [N, Cout, *(s * n)]. The last two axes go through DepthToSpace, which
+    # onnxruntime runs ~2x faster than the equivalent element-wise 8-D Transpose; the leading axes (D of a 3-D
+    # volume) through a Transpose whose innermost H x W block stays contiguous, i.e. a strided block copy.
+    #   [N, s_1..s_L, sh*sw, C, n_1..n_L, H, W] -> [N, C, n_1, s_1, .., n_L, s_L, sh*sw, H, W]
+    #   -> [-1, sh*sw, H, W] -> DepthToSpace -> [N, C, s*n ...]
+    lead = nd - 2
+    p = lambda n: f"{prefix}_{n}"  # noqa: E731
+    const = lambda n, v: inits.append(numpy_helper.from_array(np.asarray(v, dtype=np.int64), p(n)))  # noqa: E731
+    const("mid", [*strides[:lead], strides[-2] * strides[-1], cout])
     const("cout", [cout])
     const("strides", strides)
-    p = lambda n: f"{prefix}_{n}"  # noqa: E731
-    perm = [0, nd + 1] + [v for i in range(nd) for v in (nd + 2 + i, 1 + i)]
-    nodes += [helper.make_node("Concat", parts, [p("cat")], axis=1), helper.make_node("Shape", [x], [p("shape")])]
-    const("zero", [0])
-    const("one", [1])
-    const("two", [2])
-    const("sp_end", [2 + nd])
+    const("block", [-1, strides[-2] * strides[-1]])
+    for n, v in (("zero", 0), ("one", 1), ("two", 2), ("hw", 2 + lead), ("end", 2 + nd)):
+        const(n, [v])
+    perm = [0, lead + 2] + [v for i in range(lead) for v in (lead + 3 + i, 1 + i)] + [lead + 1, nd + 2 + lead - 1, nd + 2 + lead]
     nodes += [
+        helper.make_node("Concat", parts, [p("cat")], axis=1),
+        helper.make_node("Shape", [x], [p("shape")]),
         helper.make_node("Slice", [p("shape"), p("zero"), p("one")], [p("n")]),
-        helper.make_node("Slice", [p("shape"), p("two"), p("sp_end")], [p("sp")]),
+        helper.make_node("Slice", [p("shape"), p("two"), p("end")], [p("sp")]),
+        helper.make_node("Slice", [p("shape"), p("hw"), p("end")], [p("hw_in")]),
         helper.make_node("Mul", [p("sp"), p("strides")], [p("sp_out")]),
         helper.make_node("Concat", [p("n"), p("mid"), p("sp")], [p("shape_mid")], axis=0),
+        helper.make_node("Concat", [p("block"), p("hw_in")], [p("shape_block")], axis=0),
         helper.make_node("Concat", [p("n"), p("cout"), p("sp_out")], [p("shape_out")], axis=0),
         helper.make_node("Reshape", [p("cat"), p("shape_mid")], [p("mid_t")]),
-        helper.make_node("Transpose", [p("mid_t")], [p("interleaved")], perm=perm),
-        helper.make_node("Reshape", [p("interleaved"), p("shape_out")], [y]),
+        helper.make_node("Transpose", [p("mid_t")], [p("lead_done")], perm=perm),
+        helper.make_node("Reshape", [p("lead_done"), p("shape_block")], [p("blocks")]),
+        helper.make_node("DepthToSpace", [p("blocks")], [p("d2s")], blocksize=strides[-1], mode="DCR"),
+        helper.make_node("Reshape", [p("d2s"), p("shape_out")], [y]),
     ]
     return nodes, inits
 
