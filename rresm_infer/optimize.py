@@ -116,6 +116,8 @@ def _subpixel_nodes(node: onnx.NodeProto, weight: np.ndarray, bias: str | None, 
         helper.make_node("DepthToSpace", [p("blocks")], [p("d2s")], blocksize=strides[-1], mode="DCR"),
         helper.make_node("Reshape", [p("d2s"), p("shape_out")], [y]),
     ]
+    for n in nodes:  # named after their outputs, so a profile attributes them to the layer they came from
+        n.name = n.name or n.output[0]
     return nodes, inits
 
 
