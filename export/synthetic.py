@@ -220,6 +220,14 @@ def _smoothstep(x: np.ndarray) -> np.ndarray:
     return x * x * (3.0 - 2.0 * x)
 
 
+def _soft_clamp(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """x squeezed smoothly into (lo, hi): the identity well inside, softplus shoulders at both ends. Its slope is in
+    (0, 1], so it never steepens a surface (the disparity step limit survives) and leaves no crease to shade."""
+    width = 0.03 * (hi - lo)
+    y = lo + width * np.logaddexp(0.0, (x - lo) / width)
+    return hi - width * np.logaddexp(0.0, (hi - y) / width)
+
+
 def _slope_limited(w_plane: np.ndarray, w_full: np.ndarray, plane_step: float, fb: float) -> np.ndarray:
     """Blend ``w_plane + s (w_full - w_plane)`` with the largest s <= 1 whose disparity never rises by more than
     MAX_DISPARITY_STEP px from one column to the next. The plane's own step ``plane_step`` (px per column) is the
@@ -248,7 +256,8 @@ def _tissue_inverse_depth(rng: np.random.Generator, cam: _Camera, grid: _Grid, c
     u = (grid.columns() - cam.cx) / cam.focal
     v = (np.arange(grid.height, dtype=np.float64) - cam.cy) / cam.focal
     # A plane n.P = k has 1/Z = (n_x u + n_y v + n_z) / k: linear in the image coordinates.
-    tilt, azimuth = rng.uniform(0.0, 1.0) ** 1.5 * math.radians(65.0), rng.uniform(0.0, 2.0 * math.pi)
+    # Tilt up to 40 degrees: steeper planes leave the depth range within a 1280 x 1024 view at f = 1035.
+    tilt, azimuth = rng.uniform(0.0, 1.0) ** 1.5 * math.radians(40.0), rng.uniform(0.0, 2.0 * math.pi)
     nx, ny, nz = math.sin(tilt) * math.cos(azimuth), math.sin(tilt) * math.sin(azimuth), math.cos(tilt)
     gx = float(np.clip(nx / nz / centre_depth, -0.5 / cam.baseline, 0.5 / cam.baseline))
     w_plane = (1.0 + ny / nz * v)[:, None] / centre_depth + gx * u[None, :]
@@ -258,15 +267,20 @@ def _tissue_inverse_depth(rng: np.random.Generator, cam: _Camera, grid: _Grid, c
     step = 4
     xs, ys = grid.coarse_coords(cam, step)
     coarse = (ys.shape[0], xs.shape[1])
-    relief = 0.25 * rng.uniform(0.2, 1.0) * _fractal_noise(rng, coarse, rng.uniform(0.25, 0.5) * cam.focal / step,
-                                                            3, 0.45)
+    cell = rng.uniform(0.25, 0.5) * cam.focal / step
+    relief = 0.15 * rng.uniform(0.2, 1.0) * _fractal_noise(rng, coarse, cell, 3, 0.45)
+    # Interpolated lattices have slopes that vary with the lattice phase; shading shows that as a faint grid.
+    # A blur finer than the features removes it.
+    relief = cv2.GaussianBlur(relief, (0, 0), max(1.0, cell / 12.0))
     for _ in range(rng.integers(0, 4)):  # folds: a crease or a ridge along a wavy line
         across = _wavy_distance(rng, cam, xs, ys, 0.1 * cam.focal)
         width = rng.uniform(0.02, 0.08) * cam.focal
-        relief = relief + rng.uniform(-0.25, 0.2) * np.exp(-(across / width) ** 2).astype(np.float32)
-    relief_full = _resize(relief.astype(np.float32), grid.shape).astype(np.float64)
+        relief = relief + rng.uniform(-0.15, 0.12) * np.exp(-(across / width) ** 2).astype(np.float32)
+    # OpenCV's bicubic kernel leaves a ripple in the slope with the period of the coarse grid (4 px): it would show
+    # in the shading and the disparity gradient. A 2 px blur takes it out (to < 1 %).
+    relief_full = cv2.GaussianBlur(_resize(relief.astype(np.float32), grid.shape), (0, 0), 2.0).astype(np.float64)
     w = _slope_limited(w_plane, w_plane * np.exp(relief_full), cam.baseline * gx, cam.fb)
-    return np.clip(w, 1.0 / depth_range[1], 1.0 / depth_range[0])
+    return _soft_clamp(w, 1.0 / depth_range[1], 1.0 / depth_range[0])
 
 
 def _vessel_map(rng: np.random.Generator, shape: tuple[int, int], scale: float) -> np.ndarray:
@@ -277,7 +291,7 @@ def _vessel_map(rng: np.random.Generator, shape: tuple[int, int], scale: float) 
     for _ in range(rng.integers(2, 7)):
         # A stack of branches (x, y, heading, thickness, steps): the loop runs over branch segments, not pixels.
         stack = [(rng.uniform(-0.1, 1.1) * w, rng.uniform(-0.1, 1.1) * h, rng.uniform(0, 2 * math.pi),
-                  rng.uniform(1.5, 5.0) * scale, int(rng.integers(20, 60)))]
+                  rng.uniform(2.0, 7.0) * scale, int(rng.integers(20, 60)))]
         strength = rng.uniform(0.35, 1.0)
         while stack:
             x, y, heading, thick, steps = stack.pop()
@@ -292,7 +306,8 @@ def _vessel_map(rng: np.random.Generator, shape: tuple[int, int], scale: float) 
             line = np.round(np.asarray(pts) * 4).astype(np.int32)  # 2 fractional bits: sub-pixel placement
             cv2.polylines(canvas, [line], False, float(strength * min(1.0, thick)), max(1, int(round(thick))),
                           cv2.LINE_AA, shift=2)
-    return cv2.GaussianBlur(canvas, (0, 0), max(0.8, 0.5 * scale))  # band-limited, like an optical image
+    # Vessels lie under a scattering surface: soft edges (and band-limited, like any optical image).
+    return cv2.GaussianBlur(canvas, (0, 0), max(1.0, 0.8 * scale))
 
 
 def _tissue_albedo(rng: np.random.Generator, cam: _Camera, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -308,7 +323,7 @@ def _tissue_albedo(rng: np.random.Generator, cam: _Camera, shape: tuple[int, int
     base = a + mix[..., None] * (b - a)
     if rng.random() < 0.4:  # fat: yellow patches with soft borders
         fat = _fractal_noise(rng, coarse, rng.uniform(0.08, 0.2) * f / step, 3)
-        fat = _smoothstep(2.0 * (fat - rng.uniform(0.3, 1.2)))
+        fat = _smoothstep(2.0 * (fat - rng.uniform(0.7, 1.6)))
         base += fat[..., None] * (_TISSUE_PALETTE[3] * tint - base)
     # Low-texture regions are where stereo fails.
     contrast = 0.03 + 0.25 * _smoothstep(0.5 + 0.7 * _fractal_noise(rng, coarse, 0.2 * f / step, 2))
@@ -323,8 +338,8 @@ def _tissue_albedo(rng: np.random.Generator, cam: _Camera, shape: tuple[int, int
 def _shading(rng: np.random.Generator, cam: _Camera, grid: _Grid, inv_depth: np.ndarray,
              light: np.ndarray) -> np.ndarray:
     """(H, grid.width, 3): diffuse light (inverse-square falloff from the light at the endoscope tip) and the
-    specular highlight seen from the left and from the right camera. Drawn 4x coarser: lighting is smooth."""
-    step = 4
+    specular highlight seen from the left and from the right camera. Drawn 2x coarser: lighting is smooth."""
+    step = 2
     z = 1.0 / inv_depth[::step, ::step]
     xs, ys = grid.coarse_coords(cam, step)
     p = np.stack(np.broadcast_arrays(xs / cam.focal * z, ys / cam.focal * z, z), axis=-1)
@@ -338,17 +353,21 @@ def _shading(rng: np.random.Generator, cam: _Camera, grid: _Grid, inv_depth: np.
 
     # Wet tissue: micro-relief perturbs the normals, so a smooth surface still glints in small scattered spots.
     nb = n.copy()
-    nb[..., 0] += 0.35 * _fractal_noise(rng, z.shape, 6.0, 2)
-    nb[..., 1] += 0.35 * _fractal_noise(rng, z.shape, 6.0, 2)
+    nb[..., 0] += 0.2 * _fractal_noise(rng, z.shape, 5.0, 2)
+    nb[..., 1] += 0.2 * _fractal_noise(rng, z.shape, 5.0, 2)
     nb /= np.linalg.norm(nb, axis=-1, keepdims=True)
     shininess, strength = rng.uniform(40.0, 120.0), rng.uniform(0.0, 1.5) ** 2
-    maps = [diffuse]
+    maps = [cv2.GaussianBlur(diffuse.astype(np.float32), (0, 0), 1.5)]  # the same lattice-phase ripple
     for cam_x in (0.0, cam.baseline):
         to_eye = np.array([cam_x, 0.0, 0.0]) - p
         half = to_light + to_eye / np.linalg.norm(to_eye, axis=-1, keepdims=True)
         half /= np.linalg.norm(half, axis=-1, keepdims=True)
-        maps.append(strength * np.clip(np.sum(nb * half, axis=-1), 0.0, 1.0) ** shininess)
-    return np.maximum(_resize(np.dstack(maps).astype(np.float32), grid.shape), 0.0)
+        spec = strength * np.clip(np.sum(nb * half, axis=-1), 0.0, 1.0) ** shininess / (dist[..., 0] ** 2)
+        # Softened a little and upsampled linearly: bicubic would ring around the small, steep glints.
+        maps.append(cv2.GaussianBlur(spec.astype(np.float32), (0, 0), 0.7))
+    size = (grid.width, grid.height)
+    return np.dstack([_resize(maps[0], grid.shape)] + [cv2.resize(m, size, interpolation=cv2.INTER_LINEAR)
+                                                      for m in maps[1:]])
 
 
 def _flap_alpha(rng: np.random.Generator, cam: _Camera, grid: _Grid) -> np.ndarray:
@@ -361,11 +380,16 @@ def _flap_alpha(rng: np.random.Generator, cam: _Camera, grid: _Grid) -> np.ndarr
 
 
 def _make_tissue(rng: np.random.Generator, cam: _Camera, grid: _Grid, centre_depth: float,
-                 depth_range: tuple[float, float], light: np.ndarray, with_alpha: bool) -> _Tissue:
+                 depth_range: tuple[float, float], light: np.ndarray, over: _Tissue | None = None) -> _Tissue:
+    """A tissue layer; ``over``: the layer it lies on, which makes this one a flap with a soft border that stays
+    at least 3 % nearer than ``over`` everywhere (layers that cut through each other would show seams)."""
     inv_depth = _tissue_inverse_depth(rng, cam, grid, centre_depth, depth_range)
+    if over is not None:
+        # Both layers rise by at most MAX_DISPARITY_STEP per column and so does their maximum; the cap only lowers.
+        inv_depth = np.minimum(np.maximum(inv_depth, 1.03 * over.inv_depth), 1.0 / depth_range[0])
     albedo, detail = _tissue_albedo(rng, cam, grid.shape)
     light_maps = _shading(rng, cam, grid, inv_depth, light)
-    alpha = _flap_alpha(rng, cam, grid) if with_alpha else None
+    alpha = _flap_alpha(rng, cam, grid) if over is not None else None
     # Right-image column of every grid sample: x_r = x_l - f b w. Increasing along rows (slope-limited surface).
     to_grid = _RowLookup(grid.columns()[None, :] - cam.fb * inv_depth)
     colour = albedo * (detail * light_maps[..., 0])[..., None]
@@ -480,7 +504,7 @@ def _shaft_colour(shaft: _Shaft, scene: _Scene, cam_x: float, u: np.ndarray, v: 
     to_eye = np.array([cam_x, 0.0, 0.0]) - p
     half = to_light + to_eye / np.sqrt(np.sum(to_eye * to_eye, axis=-1))[:, None]
     cos_half = np.sum(normal * half, axis=-1) / np.sqrt(np.sum(half * half, axis=-1))
-    spec = (0.25 + 0.75 * metal) * np.clip(cos_half, 0.0, 1.0) ** shaft.shininess
+    spec = (0.25 + 0.75 * metal) * np.clip(cos_half, 0.0, 1.0) ** shaft.shininess / (dist * dist)
     return colour.astype(np.float32), spec.astype(np.float32)
 
 
@@ -520,10 +544,10 @@ def _make_scene(rng: np.random.Generator, cam: _Camera, depth_range: tuple[float
     light = np.array([cam.baseline / 2.0, -1.0, 0.0])  # the light guide sits between the lenses, slightly above
     lo, hi = math.log(max(depth_range[0] * 1.5, 30.0)), math.log(min(depth_range[1] * 0.75, 150.0))
     centre = math.exp(rng.uniform(lo, hi))
-    tissues = [_make_tissue(rng, cam, grid, centre, depth_range, light, with_alpha=False)]
+    tissues = [_make_tissue(rng, cam, grid, centre, depth_range, light)]
     if rng.random() < 0.45:
         tissues.append(_make_tissue(rng, cam, grid, centre * rng.uniform(0.55, 0.85), depth_range, light,
-                                    with_alpha=True))
+                                    over=tissues[0]))
     count = int(rng.integers(0, max_instruments + 1)) if max_instruments > 0 else 0
     shafts = _make_shafts(rng, cam, grid, tissues[0], depth_range, count)
     columns = np.ascontiguousarray(np.broadcast_to(grid.columns()[None, :], grid.shape))
