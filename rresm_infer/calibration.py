@@ -25,9 +25,12 @@ _KEY_SPELLINGS: dict[str, tuple[str, ...]] = {
     "R": ("R",),
     "T": ("T",),
 }
+_SIZE_KEYS = ("image_width", "image_height", "width", "height", "image_size", "imageSize")
+_WANTED_KEYS = tuple(k for spellings in _KEY_SPELLINGS.values() for k in spellings) + _SIZE_KEYS
 # A baseline this short is not an endoscope in millimetres; it is almost always a calibration saved in metres.
 _MIN_BASELINE_MM = 0.5
 _ROTATION_TOL = 1e-3
+_MAX_MATRIX_ELEMENTS = 16  # Q, the largest matrix a calibration file holds, is 4 x 4
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -83,8 +86,8 @@ def _read_json(path: Path) -> dict[str, Any]:
     # objects and hand-written nested lists, and errors carry json's line/column.
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CalibrationError(f"not a readable JSON calibration ({e})", path) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:  # deep nesting: recursion
+        raise CalibrationError(f"not a readable JSON calibration ({type(e).__name__}: {e})", path) from None
     if not isinstance(doc, dict):
         raise CalibrationError("JSON calibration must be an object with keys K1 D1 K2 D2 R T", path)
     return {k: _json_value(v, k, path) for k, v in doc.items()}
@@ -109,27 +112,81 @@ def _read_filestorage(path: Path) -> dict[str, Any]:
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except (cv2.error, SystemError) as e:  # a parse error surfaces as SystemError from the constructor
-        text = str(e.__cause__ or e).strip()
-        reason = text.splitlines()[-1] if text else "parse error"
-        raise CalibrationError(f"not a readable OpenCV calibration file ({reason})", path) from None
+        raise CalibrationError(f"not a readable OpenCV calibration file ({_cv_reason(e)})", path) from None
     try:
         if not fs.isOpened():
             raise CalibrationError("not a readable OpenCV calibration file", path)
+        root = fs.root()
+        if not root.isMap():
+            raise CalibrationError("not an OpenCV calibration file (no top-level map of keys)", path)
         out: dict[str, Any] = {}
-        for key in fs.root().keys():
+        # Only the entries we use are read: a tool's extra entries (per-view poses, P1/P2...) can neither break nor
+        # slow down loading.
+        for key in _WANTED_KEYS:
             node = fs.getNode(key)
-            if node.isMap() or node.isSeq():
-                mat = node.mat()
-                if mat is None and node.isSeq():
-                    mat = np.array([node.at(i).real() for i in range(node.size())], dtype=np.float64)
-                out[key] = None if mat is None else np.asarray(mat, dtype=np.float64)
-            elif node.isReal() or node.isInt():
-                out[key] = node.real()
-            elif node.isString():
-                out[key] = node.string()
+            if node.isNone():
+                continue
+            try:
+                out[key] = _filestorage_value(node)
+            except (cv2.error, SystemError, ValueError, TypeError, OverflowError) as e:
+                # A node that looks like a matrix but is not one (no rows, wrong data count, nested data...).
+                raise CalibrationError(f"malformed entry {key!r} ({_cv_reason(e)})", path) from None
         return out
     finally:
         fs.release()
+
+
+def _filestorage_value(node: cv2.FileNode) -> Any:
+    if node.isMap():
+        return _filestorage_matrix(node)
+    if node.isSeq():
+        return _filestorage_numbers(node, "sequence")
+    if node.isReal() or node.isInt():
+        return node.real()
+    if node.isString():
+        return node.string()
+    return None
+
+
+def _filestorage_matrix(node: cv2.FileNode) -> np.ndarray | None:
+    """An ``!!opencv-matrix`` map read element by element, after checking rows x cols against the data.
+
+    Not ``FileNode.mat()``: given a rows/cols that overflows int (e.g. ``cols: 99999999999999999999``) it corrupts
+    the heap and aborts the whole process, which no exception handler can catch.
+    """
+    rows, cols, data = node.getNode("rows"), node.getNode("cols"), node.getNode("data")
+    if data.isNone():
+        return None  # some other map; ignored unless it is a key we need, which then reports "not a matrix"
+    dt = node.getNode("dt")
+    if dt.isString() and not dt.string().strip().isalpha():
+        raise ValueError(f"multi-channel dt {dt.string()!r}; calibration matrices have one channel")
+    shape = []
+    for name, dim in (("rows", rows), ("cols", cols)):
+        value = dim.real() if dim.isInt() else None
+        if value is None or not 1 <= value <= _MAX_MATRIX_ELEMENTS:
+            raise ValueError(f"{name} must be an integer in 1..{_MAX_MATRIX_ELEMENTS}")
+        shape.append(int(value))
+    values = _filestorage_numbers(data, "data")
+    if values.size != shape[0] * shape[1]:
+        raise ValueError(f"data holds {values.size} values for {shape[0]} x {shape[1]}")
+    return values.reshape(shape)
+
+
+def _filestorage_numbers(node: cv2.FileNode, what: str) -> np.ndarray:
+    if not node.isSeq():
+        raise ValueError(f"{what} is not a sequence")
+    n = node.size()
+    if n > _MAX_MATRIX_ELEMENTS:
+        raise ValueError(f"{what} holds {n} values; no calibration entry has more than {_MAX_MATRIX_ELEMENTS}")
+    items = [node.at(i) for i in range(n)]
+    if not all(item.isReal() or item.isInt() for item in items):
+        raise ValueError(f"{what} holds something other than numbers")
+    return np.array([item.real() for item in items], dtype=np.float64)
+
+
+def _cv_reason(e: BaseException) -> str:
+    text = str(e.__cause__ or e).strip()
+    return text.splitlines()[-1].strip() if text else type(e).__name__
 
 
 def _from_values(values: dict[str, Any], path: Path) -> StereoCalibration:
@@ -152,9 +209,13 @@ def _image_size(values: dict[str, Any], K1: np.ndarray, path: Path) -> tuple[int
     A 2-vector is ambiguous: the SCARED toolkit writes (rows, cols), other tools (width, height). We take the
     order that puts the left principal point nearer the image centre, which is right for any sane camera.
     """
-    for wk, hk in (("image_width", "image_height"), ("width", "height")):
+    for wk, hk in (_SIZE_KEYS[0:2], _SIZE_KEYS[2:4]):
         if values.get(wk) is not None and values.get(hk) is not None:
-            return _positive_size(float(values[wk]), float(values[hk]), path)
+            try:
+                w, h = float(values[wk]), float(values[hk])
+            except (TypeError, ValueError):
+                raise CalibrationError(f"{wk}/{hk} must be numbers", path) from None
+            return _positive_size(w, h, path)
     raw = values.get("image_size", values.get("imageSize"))
     if raw is None:
         return None
