@@ -116,17 +116,40 @@ def test_warmup_and_argument_checks(constant_model, toy_calibration):
         DepthEstimator(constant_model, scale=0)
 
 
+def textured_pair(seed, h, w, disparity=6, dy=0):
+    """A smooth random texture and the same scene shifted: features to track, a real (toy) stereo pair."""
+    noise = np.random.default_rng(seed).random((h // 4 + 1, w // 4 + 1, 3)).astype(np.float32)
+    left = (cv2.resize(noise, (w, h), interpolation=cv2.INTER_CUBIC).clip(0, 1) * 255).astype(np.uint8)
+    m = np.float32([[1, 0, -disparity], [0, 1, dy]])
+    return left, cv2.warpAffine(left, m, (w, h), borderMode=cv2.BORDER_REFLECT)
+
+
 def test_eight_threads_match_single_thread(red_model, toy_calibration):
-    est = DepthEstimator(red_model, toy_calibration)
-    pairs = [(image(10 + i), image(50 + i)) for i in range(16)]
-    serial = [est.predict(l, r) for l, r in pairs]
-    results = [None] * len(pairs)
+    """One estimator, 8 threads started together, 240 calls over 24 different pairs of two sizes (so rectifiers
+    are built under contention), each thread in its own order: every result equals a fresh single-threaded one."""
+    import dataclasses
+    import random
+
+    K = np.array([[120.0, 0, 63.5], [0, 120.0, 47.5], [0, 0, 1]])  # big enough frames for the alignment check
+    calib = dataclasses.replace(toy_calibration, K1=K, K2=K, image_size=None)  # two image sizes, one calibration
+    sizes = [(96, 128), (104, 136)]
+    pairs = [textured_pair(i, *sizes[i % 2], dy=(3 if i % 5 == 0 else 0)) for i in range(24)]
+    reference = DepthEstimator(red_model, calib)
+    serial = [reference.predict(l, r) for l, r in pairs]
+    assert any(s.alignment.misaligned for s in serial) and any(s.alignment.misaligned is False for s in serial)
+
+    shared = DepthEstimator(red_model, calib)  # cold: no rectifier cached yet
+    start = threading.Barrier(8)
+    results: list[list[tuple[int, StereoResult]]] = [[] for _ in range(8)]
     errors = []
 
     def work(tid):
+        order = [i for _ in range(10) for i in range(len(pairs))][tid::8]
+        random.Random(tid).shuffle(order)
         try:
-            for i in range(tid, len(pairs), 8):
-                results[i] = est.predict(*pairs[i])
+            start.wait()
+            for i in order:
+                results[tid].append((i, shared.predict(*pairs[i])))
         except Exception as e:  # surfaced below; a thread's exception would otherwise vanish
             errors.append(e)
 
@@ -136,10 +159,16 @@ def test_eight_threads_match_single_thread(red_model, toy_calibration):
     for t in threads:
         t.join()
     assert not errors
-    for a, b in zip(serial, results):
-        np.testing.assert_array_equal(a.disparity, b.disparity)
-        np.testing.assert_array_equal(a.depth, b.depth)
-        np.testing.assert_array_equal(a.rectified_left, b.rectified_left)
+    assert sum(len(r) for r in results) == 240
+    for i, got in (item for per_thread in results for item in per_thread):
+        want = serial[i]
+        np.testing.assert_array_equal(got.disparity, want.disparity)
+        np.testing.assert_array_equal(got.depth, want.depth)
+        np.testing.assert_array_equal(got.valid, want.valid)
+        np.testing.assert_array_equal(got.rectified_left, want.rectified_left)
+        np.testing.assert_array_equal(got.rectified_right, want.rectified_right)
+        np.testing.assert_array_equal(got.Q, want.Q)
+        assert got.alignment == want.alignment and got.warnings == want.warnings
 
 
 def test_scared_pipeline_with_constant_disparity(shared_data, model_factory):
