@@ -213,16 +213,16 @@ def train(args: argparse.Namespace) -> Path:
                 val_epe = ""
                 if val_set is not None and (step % args.val_every == 0 or step == args.steps):
                     val_epe = f"{validate(model, val_set, device, bf16, config.max_disparity):.4f}"
-                writer.writerow([step, f"{float(loss):.4f}", *(f"{float(p):.4f}" for p in parts),
+                writer.writerow([step, f"{float(loss.detach()):.4f}", *(f"{float(p.detach()):.4f}" for p in parts),
                                  optimizer.param_groups[0]["lr"], f"{dt:.3f}", val_epe])
                 log.flush()
                 if step % args.save_every == 0 or step == args.steps:
                     checkpoint(step)
                 if progress is not None:
-                    progress.set_postfix(loss=f"{float(loss):.3f}", **({"val_epe": val_epe} if val_epe else {}))
+                    progress.set_postfix(loss=f"{float(loss.detach()):.3f}", **({"val_epe": val_epe} if val_epe else {}))
                     progress.update(1)
-            if not math.isfinite(float(loss)):
-                raise FloatingPointError(f"loss became {float(loss)} at step {step}")
+            if not math.isfinite(float(loss.detach())):
+                raise FloatingPointError(f"loss became {float(loss.detach())} at step {step}")
         epoch += 1
     extra = {"replica_max_abs_diff": replica_max_difference(model)} if distributed else {}
     if rank == 0:

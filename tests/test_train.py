@@ -1,0 +1,74 @@
+"""One training step for each named config, checkpoint/resume, and DDP over two CPU processes (gloo)."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from export.config import CONFIGS, get_config
+from export.loss import stage_losses
+from export.rresm import Predictions, RRESM
+from export.train import load_checkpoint, main as train_main
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_loss_masks_and_weights_each_stage():
+    gt = torch.tensor([[[0.0, 10.0, 200.0, 20.0]]])  # 0 and >= 192 are not supervised
+    p0 = torch.tensor([[[[5.0, 10.5, 0.0, 20.0]]]])
+    p1 = torch.tensor([[[[5.0, 13.0, 0.0, 20.0]]]])
+    p2 = torch.tensor([[[[5.0, 10.0, 0.0, 22.0]]]])
+    total, parts = stage_losses(Predictions(p0, p1, p2), gt, 192)
+    # smooth-L1 (beta 1) by hand: stage 0 (0.125 + 0) / 2, stage 1 (2.5 + 0) / 2, stage 2 (0 + 1.5) / 2
+    expected = [0.0625, 1.25, 0.75]
+    assert [float(p) for p in parts] == pytest.approx(expected)
+    assert float(total) == pytest.approx(sum(expected) / 3)
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_one_training_step_changes_the_weights(name):
+    torch.manual_seed(0)
+    model = RRESM(get_config(name)).train()
+    opt = torch.optim.Adam(model.parameter_groups(1e-3))
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    left, right = torch.rand(1, 3, 64, 128), torch.rand(1, 3, 64, 128)
+    gt = torch.full((1, 64, 128), 12.0)
+    loss, _ = stage_losses(model(left, right), gt, 192)
+    loss.backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters() if p.requires_grad)
+    opt.step()
+    after = model.state_dict()
+    assert torch.isfinite(loss)
+    for prefix in ("feature.encoder.conv_stem", "aggregation.hourglass.mca1.mamba.fwd.mixer.A_log", "hfdo.proj", "head0"):
+        key = next(k for k in after if k.startswith(prefix))
+        assert not torch.equal(before[key], after[key]), key
+
+
+def _train_args(out: Path, steps: int) -> list[str]:
+    return ["--config", "rresm_small", "--data", "synthetic:8", "--val", "synthetic-val:1", "--steps", str(steps),
+            "--batch", "1", "--crop", "64x128", "--out", str(out), "--save-every", "1", "--val-every", "2",
+            "--workers", "0", "--no-progress", "--bf16", "off"]
+
+
+def test_checkpoint_resume_and_log(tmp_path):
+    train_main(_train_args(tmp_path, 2))
+    ckpt = load_checkpoint(tmp_path / "latest.pt")
+    assert ckpt["step"] == 2 and "optimizer" in ckpt
+    train_main(_train_args(tmp_path, 3) + ["--resume", str(tmp_path / "latest.pt")])
+    assert load_checkpoint(tmp_path / "model.pt")["step"] == 3
+    rows = (tmp_path / "log.csv").read_text().strip().splitlines()
+    assert rows[0].startswith("step,loss") and [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"]
+    assert rows[2].split(",")[-1] != ""  # validation EPE at step 2
+
+
+def test_ddp_two_cpu_processes_keep_weights_equal(tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29533",
+           "-m", "export.train", *_train_args(tmp_path, 2)]
+    result = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    ckpt = load_checkpoint(tmp_path / "model.pt")
+    assert ckpt["step"] == 2 and ckpt["batch"] == 2
+    assert ckpt["replica_max_abs_diff"] == 0.0
