@@ -102,6 +102,23 @@ def parity(model: RRESM, onnx_path: str | Path, pairs: list[tuple[np.ndarray, np
     return out
 
 
+def real_pair(folder: str | Path, multiple: int) -> tuple[np.ndarray, np.ndarray]:
+    """The Middlebury Motorcycle pair of ``folder`` (im0.png, im1.png) as the graph takes it: RGB in [0, 1],
+    1 x 3 x H x W, edge-padded at the bottom and right to a multiple of ``multiple`` as the runtime pads."""
+    import cv2
+
+    from rresm_infer.padding import pad_to_multiple
+
+    views = []
+    for name in ("im0.png", "im1.png"):
+        bgr = cv2.imread(str(Path(folder) / name), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise FileNotFoundError(f"{Path(folder) / name}: not a readable image")
+        rgb = np.ascontiguousarray(bgr[..., ::-1].transpose(2, 0, 1)[None], dtype=np.float32) / np.float32(255.0)
+        views.append(pad_to_multiple(rgb, multiple)[0])
+    return views[0], views[1]
+
+
 def checkpoint_metadata(ckpt_path: str | Path, ckpt: dict, version: str) -> dict[str, str]:
     config = ckpt["config"]
     return {
@@ -124,7 +141,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("checkpoint", help=".pt with {config, state_dict} (train.py's model.pt)")
     p.add_argument("--out", required=True)
     p.add_argument("--version", default="0.1.0")
-    p.add_argument("--verify", action="store_true", help="parity against PyTorch on random pairs at two sizes")
+    p.add_argument("--verify", action="store_true",
+                   help="parity against PyTorch on random pairs at two sizes and on the real pair of --real")
+    p.add_argument("--real", default=str(Path(__file__).resolve().parents[1].parent / "shared" / "data" /
+                                         "middlebury2014_motorcycle_Q"),
+                   help="folder with im0.png/im1.png for the real-pair parity (skipped where it is absent)")
     args = p.parse_args(argv)
     ckpt = load_checkpoint(args.checkpoint)
     model = build_model(ckpt).eval()
@@ -136,7 +157,16 @@ def main(argv: list[str] | None = None) -> None:
         m = model.config.pad_multiple
         rng = np.random.default_rng(0)
         pairs = [tuple(rng.random((1, 3, h, w), dtype=np.float32) for _ in range(2)) for h, w in ((4 * m, 6 * m), (5 * m, 8 * m))]
-        print("max |disparity difference| px:", ", ".join(f"{d:.2e}" for d in parity(model, args.out, pairs)))
+        names = [f"random {p[0].shape[2]}x{p[0].shape[3]}" for p in pairs]
+        if (Path(args.real) / "im0.png").exists():
+            pairs.append(real_pair(args.real, m))
+            names.append(f"{Path(args.real).name} {pairs[-1][0].shape[2]}x{pairs[-1][0].shape[3]}")
+        else:
+            print(f"{args.real}: absent, real-pair parity skipped")
+        diffs = parity(model, args.out, pairs)
+        print("max |disparity difference| px:", ", ".join(f"{n}: {d:.2e}" for n, d in zip(names, diffs)))
+        if max(diffs) > 1e-3:
+            raise SystemExit(f"{args.out}: parity {max(diffs):.2e} px exceeds 1e-3 px")
 
 
 if __name__ == "__main__":

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from export.config import get_config
-from export.export_onnx import check_graph, checkpoint_metadata, deployed_parameter_count, export_model, parity
+from export.export_onnx import (check_graph, checkpoint_metadata, deployed_parameter_count, export_model, parity,
+                                real_pair)
 from export.rresm import RRESM
 from export.train import file_sha256
 
@@ -30,6 +31,14 @@ def test_parity_at_two_sizes(exported):
     rng = np.random.default_rng(0)
     pairs = [tuple(rng.random((1, 3, h, w), dtype=np.float32) for _ in range(2)) for h, w in ((96, 160), (128, 224))]
     assert max(parity(model, path, pairs)) <= 1e-3
+
+
+def test_parity_on_a_real_pair(exported, shared_data):
+    """Middlebury Motorcycle (741 x 497, padded to 768 x 512): real textures, not just noise."""
+    model, path, _, _ = exported
+    left, right = real_pair(shared_data / "middlebury2014_motorcycle_Q", model.config.pad_multiple)
+    assert left.shape == (1, 3, 512, 768) and 0.0 <= left.min() and left.max() <= 1.0
+    assert max(parity(model, path, [(left, right)])) <= 1e-3
 
 
 def test_batch_dimension_is_dynamic(exported):
