@@ -53,7 +53,8 @@ def training_summary(log_csv: Path) -> dict:
     }
 
 
-def build_card(ckpt_path: Path, onnx_path: Path, log_csv: Path | None, evals: dict[str, Path], note: str) -> dict:
+def build_card(ckpt_path: Path, onnx_path: Path, log_csv: Path | None, evals: dict[str, Path], note: str,
+               reproduce: dict[str, str] | None = None, wall_seconds: float | None = None) -> dict:
     ckpt = load_checkpoint(ckpt_path)
     config = RRESMConfig.from_dict(ckpt["config"])
     model = RRESM(config)
@@ -67,6 +68,7 @@ def build_card(ckpt_path: Path, onnx_path: Path, log_csv: Path | None, evals: di
             "batch": ckpt.get("batch"),
             "crop": ckpt.get("crop"),
             "machine": f"{platform.processor() or platform.machine()}, {platform.system()}",
+            "wall_seconds": wall_seconds,
             **(training_summary(log_csv) if log_csv else {}),
         },
         "graph_contract": {
@@ -75,6 +77,7 @@ def build_card(ckpt_path: Path, onnx_path: Path, log_csv: Path | None, evals: di
         },
         "files": {p.name: {"sha256": file_sha256(p), "bytes": p.stat().st_size} for p in (onnx_path, ckpt_path)},
         "metrics": {name: json.loads(Path(path).read_text()) for name, path in evals.items()},
+        "reproduce": reproduce or {},
         "paper_vs_release": CHOICES,
         "note": note,
     }
@@ -87,11 +90,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--onnx", required=True, type=Path)
     p.add_argument("--log", type=Path, default=None)
     p.add_argument("--eval", action="append", default=[], help="name=path/to/summary.json (rresm-eval output)")
+    p.add_argument("--reproduce", action="append", default=[], help="name=command that reproduces a metric or file")
+    p.add_argument("--wall-seconds", type=float, default=None, help="training wall time, measured by the caller")
     p.add_argument("--note", default="")
     p.add_argument("--out", required=True, type=Path)
     args = p.parse_args(argv)
     evals = dict(e.split("=", 1) for e in args.eval)
-    card = build_card(args.checkpoint, args.onnx, args.log, {k: Path(v) for k, v in evals.items()}, args.note)
+    card = build_card(args.checkpoint, args.onnx, args.log, {k: Path(v) for k, v in evals.items()}, args.note,
+                      dict(r.split("=", 1) for r in args.reproduce), args.wall_seconds)
     args.out.write_text(json.dumps(card, indent=2) + "\n")
     print(f"wrote {args.out}")
 

@@ -85,3 +85,28 @@ def test_checker_rejects_control_flow():
                                    [onnx.helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, None)])
     with pytest.raises((ValueError, onnx.checker.ValidationError)):
         check_graph(onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", 17)]))
+
+
+def test_model_card_is_what_the_runtime_verifies(exported, tmp_path):
+    """The card the training side writes is the one the runtime checks the default model against."""
+    import hashlib
+
+    from export.model_card import build_card
+    from rresm_infer.errors import ModelError
+    from rresm_infer.session import verify_against_card
+
+    model, onnx_path, _, ckpt_path = exported
+    summary = tmp_path / "summary.json"
+    summary.write_text(json.dumps({"model": {"epe": 1.5}, "sgbm_filled": {"epe": 2.0}}))
+    card = build_card(ckpt_path, onnx_path, None, {"synthetic": summary}, "test", {"synthetic": "rresm-eval ..."}, 12.0)
+    assert card["files"][onnx_path.name]["sha256"] == hashlib.sha256(onnx_path.read_bytes()).hexdigest()
+    assert card["parameters"]["deployed"] == deployed_parameter_count(model)
+    assert card["parameters"]["total"] == sum(p.numel() for p in model.parameters())
+    assert card["metrics"]["synthetic"]["sgbm_filled"]["epe"] == 2.0 and card["training"]["wall_seconds"] == 12.0
+    card_path = tmp_path / "card.json"
+    card_path.write_text(json.dumps(card))
+    verify_against_card(onnx_path, card_path)  # accepted as written
+    card["files"][onnx_path.name]["sha256"] = "0" * 64
+    card_path.write_text(json.dumps(card))
+    with pytest.raises(ModelError, match="does not match"):
+        verify_against_card(onnx_path, card_path)
