@@ -22,7 +22,7 @@ from .calibration import StereoCalibration
 from .depth import depth_from_disparity, points_from_disparity, q_matrix, valid_disparity
 from .errors import CalibrationError, ImageError, InferenceError
 from .images import check_color_order, convert_color_order, load_pair
-from .padding import pad_to_multiple, resize_disparity, resize_image, scaled_size, unpad
+from .padding import pad_to_multiple, padding_for, resize_disparity, resize_image, scaled_size, unpad
 from .rectification import StereoRectifier
 from .session import StereoSession, default_model_path
 
@@ -88,6 +88,14 @@ class DepthEstimator:
 
     ``alignment_check`` (default on, a few ms per pair) measures the vertical misalignment of the rectified pair
     and adds a warning to the result (and the log) when the rows disagree: the calibration does not fit the images.
+
+    Warm-up: ``warmup=True`` (or a ``warmup_size=(height, width)``, which implies it) runs :meth:`warmup` at
+    construction; it needs an image size, from ``warmup_size`` or else the calibration's, and raises
+    CalibrationError when neither is known. Without it the first ``predict`` at each size pays the warm-up.
+
+    GPU: ``providers="cuda"`` runs CUDA with IO binding; ``"tensorrt"`` runs TensorRT with CUDA and CPU fallbacks,
+    fp16 unless ``trt_fp16_enable=False``, engines cached in ``trt_engine_cache_path`` (default
+    ``~/.cache/rresm_infer/trt``). ``io_binding`` overrides the default (on for CUDA and TensorRT, off for CPU).
     """
 
     def __init__(
@@ -100,10 +108,14 @@ class DepthEstimator:
         color_order: str = "BGR",
         warmup: bool = False,
         *,
+        warmup_size: tuple[int, int] | None = None,
         focal_px: float | None = None,
         baseline_mm: float | None = None,
         intra_op_threads: int | None = None,
         alignment_check: bool = True,
+        trt_fp16_enable: bool = True,
+        trt_engine_cache_path: str | Path | None = None,
+        io_binding: bool | None = None,
     ) -> None:
         self.alignment_check = bool(alignment_check)
         self.color_order = check_color_order(color_order)
@@ -122,13 +134,14 @@ class DepthEstimator:
             raise ValueError("focal_px and baseline_mm must be positive")
         self.focal_px, self.baseline_mm = focal_px, baseline_mm
         self.model_path = Path(model) if model is not None else default_model_path()
-        self.session = StereoSession(self.model_path, providers=providers, intra_op_threads=intra_op_threads)
+        self.session = StereoSession(
+            self.model_path, providers=providers, intra_op_threads=intra_op_threads,
+            trt_fp16_enable=trt_fp16_enable, trt_engine_cache_path=trt_engine_cache_path, io_binding=io_binding,
+        )
         self._rectifiers: dict[tuple[int, int], StereoRectifier] = {}
         self._lock = threading.Lock()
-        if warmup and calibration is not None and calibration.image_size is not None:
-            w, h = scaled_size(*calibration.image_size, self.scale)
-            m = self.session.pad_multiple
-            self.session.warmup(-(-h // m) * m, -(-w // m) * m)
+        if warmup or warmup_size is not None:
+            self.warmup(warmup_size)
 
     @property
     def providers(self) -> tuple[str, ...]:
@@ -144,6 +157,32 @@ class DepthEstimator:
                 rect = StereoRectifier(self.calibration, image_size, alpha=self.alpha)
                 self._rectifiers[image_size] = rect
             return rect
+
+    def warmup(self, image_size: tuple[int, int] | None = None) -> None:
+        """Build the rectification maps and run the network once for input images of ``image_size``.
+
+        ``image_size`` is (height, width) of the input images, as ``image.shape[:2]``; None takes the calibration's
+        image size. Safe to call while other threads predict.
+        """
+        calib = self.calibration
+        calib_size = None if calib is None else calib.image_size  # (width, height)
+        if image_size is None:
+            if calib is None or calib_size is None:
+                where = "no calibration was given" if calib is None else f"calibration {calib.source} has no image size"
+                raise CalibrationError(f"warm-up needs the input image size: {where}; pass (height, width)")
+            w, h = calib_size
+        else:
+            if len(image_size) != 2 or not all(isinstance(v, (int, np.integer)) and v > 0 for v in image_size):
+                raise ValueError(f"warm-up size must be (height, width), positive integers; got {image_size!r}")
+            h, w = (int(v) for v in image_size)
+            if calib_size is not None and calib_size != (w, h):
+                raise ImageError(f"warm-up size is {w}x{h} but the calibration {calib.source} is for "
+                                 f"{calib_size[0]}x{calib_size[1]}")
+        if calib is not None:
+            self.rectifier((w, h))
+        nw, nh = scaled_size(w, h, self.scale)
+        pad = padding_for(nh, nw, self.session.pad_multiple)
+        self.session.warmup(nh + pad.bottom, nw + pad.right)  # the padded size predict will feed
 
     def predict(self, left: ImageSource, right: ImageSource) -> StereoResult:
         timings: dict[str, float] = {}

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from importlib.resources import files
 from pathlib import Path
 from types import MappingProxyType
-from typing import Mapping
+from typing import Mapping, NamedTuple
 
 import numpy as np
 import onnxruntime as ort
@@ -28,62 +28,147 @@ _PROVIDER_ALIASES = {
     "cuda": "CUDAExecutionProvider",
     "tensorrt": "TensorrtExecutionProvider",
 }
-_AUTO_PREFERENCE = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
+_CPU, _CUDA, _TRT = "CPUExecutionProvider", "CUDAExecutionProvider", "TensorrtExecutionProvider"
+# Providers whose memory is on a CUDA device: IO binding puts the output there.
+_CUDA_DEVICE_PROVIDERS = (_CUDA, _TRT)
+# TensorRT engines are keyed by model, GPU and TensorRT version inside the folder, so one per-user folder serves all
+# models; building a 1280x1024 engine takes minutes, loading a cached one seconds.
+DEFAULT_TRT_ENGINE_CACHE_PATH = Path("~/.cache/rresm_infer/trt")
 _ONNX_MAGIC_MIN_BYTES = 16
 
+ProviderSpec = str | tuple[str, Mapping[str, object]]
 
-def resolve_providers(providers: str | Sequence[str]) -> tuple[list[str], str | None]:
-    """The provider list to hand to onnxruntime, and the one that must end up first (None for "auto")."""
-    available = ort.get_available_providers()
+
+class ProviderPlan(NamedTuple):
+    """What to hand to ``ort.InferenceSession``, and the provider that must come first in ``get_providers()``."""
+
+    providers: list[str]
+    provider_options: list[dict[str, str]]
+    required: str | None  # None for "auto": whatever it gets is logged, not enforced
+
+
+def provider_defaults(
+    name: str, *, trt_fp16_enable: bool = True, trt_engine_cache_path: str | Path | None = None
+) -> dict[str, str]:
+    """The SDK's provider_options for one execution provider (strings, as onnxruntime stores them)."""
+    if name == _CUDA:
+        # EXHAUSTIVE: a stream has one input size, so cuDNN's one-off search per shape (paid by the warm-up)
+        # buys the fastest convolutions for every later frame. kSameAsRequested: the default arena doubles on
+        # growth, which at 1280x1024 reserves far more than the model needs.
+        return {"device_id": "0", "cudnn_conv_algo_search": "EXHAUSTIVE", "arena_extend_strategy": "kSameAsRequested"}
+    if name == _TRT:
+        cache = str(Path(trt_engine_cache_path or DEFAULT_TRT_ENGINE_CACHE_PATH).expanduser())
+        return {
+            "device_id": "0",
+            "trt_fp16_enable": str(bool(trt_fp16_enable)),
+            "trt_engine_cache_enable": "True",
+            "trt_engine_cache_path": cache,
+            # The timing cache speeds up engine builds for new shapes; without a path it lands in the working dir.
+            "trt_timing_cache_enable": "True",
+            "trt_timing_cache_path": cache,
+        }
+    return {}
+
+
+def resolve_providers(
+    providers: str | Sequence[ProviderSpec] = "auto",
+    *,
+    trt_fp16_enable: bool = True,
+    trt_engine_cache_path: str | Path | None = None,
+    available: Sequence[str] | None = None,
+) -> ProviderPlan:
+    """The (providers, provider_options) for ``ort.InferenceSession``; no session is made, nothing is written.
+
+    "auto": CUDA where this onnxruntime has it, else CPU (where CUDA then cannot start, having no GPU,
+    StereoSession builds on CPU and logs why). Never TensorRT: onnxruntime-gpu lists it as available
+    whether or not the TensorRT libraries are installed. "tensorrt" is TensorRT with CUDA and CPU as fallbacks for
+    the nodes TensorRT does not take; "cuda" is CUDA with CPU. A list takes aliases, onnxruntime names or
+    (name, options) pairs whose options override the SDK's. ``available`` defaults to
+    ``ort.get_available_providers()``.
+    """
+    available = list(ort.get_available_providers() if available is None else available)
+    user_options: dict[str, Mapping[str, object]] = {}
+    required: str | None
     if isinstance(providers, str):
         key = providers.lower()
         if key == "auto":
-            return [p for p in _AUTO_PREFERENCE if p in available], None
-        if key not in _PROVIDER_ALIASES:
+            names, required = ([_CUDA] if _CUDA in available else []), None
+        elif key not in _PROVIDER_ALIASES:
             raise ProviderError(f"unknown provider {providers!r}; use auto, cpu, cuda, tensorrt or a list")
-        requested = [_PROVIDER_ALIASES[key]]
+        else:
+            names = [_PROVIDER_ALIASES[key]]
+            if names[0] == _TRT and _CUDA in available:
+                names.append(_CUDA)
+            required = names[0]
     else:
-        requested = [_PROVIDER_ALIASES.get(p.lower(), p) for p in providers]
-        if not requested:
+        names = []
+        for spec in providers:
+            name, options = (spec, {}) if isinstance(spec, str) else (spec[0], spec[1])
+            name = _PROVIDER_ALIASES.get(name.lower(), name)
+            names.append(name)
+            user_options[name] = options
+        if not names:
             raise ProviderError("the provider list is empty")
-    missing = [p for p in requested if p not in available]
+        required = names[0]
+    missing = [p for p in names if p not in available]
     if missing:
         raise ProviderError(
             f"execution provider {', '.join(missing)} is not available in this onnxruntime "
             f"(available: {', '.join(available)})"
         )
-    if "CPUExecutionProvider" not in requested:
-        requested.append("CPUExecutionProvider")  # the fallback for ops the accelerator lacks
-    return requested, requested[0]
+    if _CPU not in names:
+        names.append(_CPU)  # the fallback for ops the accelerator lacks
+    options = [
+        {**provider_defaults(n, trt_fp16_enable=trt_fp16_enable, trt_engine_cache_path=trt_engine_cache_path),
+         **{str(k): str(v) for k, v in user_options.get(n, {}).items()}}
+        for n in names
+    ]
+    return ProviderPlan(names, options, required)
 
 
 class StereoSession:
-    """Loads and checks an RRESM ONNX graph; ``run`` is safe to call from many threads at once."""
+    """Loads and checks an RRESM ONNX graph; ``run`` is safe to call from many threads at once.
+
+    ``io_binding`` (default: on when the session runs on CUDA or TensorRT) runs through an onnxruntime IOBinding:
+    inputs bound from numpy, the output left on the device by the run and copied to the host once afterwards.
+    ``trt_fp16_enable`` (default True) and ``trt_engine_cache_path`` (default ``~/.cache/rresm_infer/trt``) apply
+    to the TensorRT provider only.
+    """
 
     def __init__(
         self,
         path: str | Path,
-        providers: str | Sequence[str] = "auto",
+        providers: str | Sequence[ProviderSpec] = "auto",
         intra_op_threads: int | None = None,
+        *,
+        trt_fp16_enable: bool = True,
+        trt_engine_cache_path: str | Path | None = None,
+        io_binding: bool | None = None,
     ) -> None:
         self.path = Path(path)
         _check_file(self.path)
-        provider_list, required = resolve_providers(providers)
+        plan = resolve_providers(
+            providers, trt_fp16_enable=trt_fp16_enable, trt_engine_cache_path=trt_engine_cache_path
+        )
+        for name, opts in zip(plan.providers, plan.provider_options):
+            if name == _TRT and opts.get("trt_engine_cache_path"):  # made here, not left to each onnxruntime version
+                Path(opts["trt_engine_cache_path"]).mkdir(parents=True, exist_ok=True)
         options = ort.SessionOptions()
         if intra_op_threads is not None:
             options.intra_op_num_threads = int(intra_op_threads)
         options.log_severity_level = 3  # onnxruntime's own warnings go to stderr unasked; we report ours
-        try:
-            self._session = ort.InferenceSession(str(self.path), sess_options=options, providers=provider_list)
-        except Exception as e:  # onnxruntime raises its own pybind types (InvalidProtobuf, Fail, ...)
-            raise ModelError(f"onnxruntime cannot load the model ({_first_line(e)})", self.path) from None
+        self._session = self._create(options, plan)
         self.providers: tuple[str, ...] = tuple(self._session.get_providers())
-        if required is not None and (not self.providers or self.providers[0] != required):
+        if plan.required is not None and (not self.providers or self.providers[0] != plan.required):
             raise ProviderError(
-                f"asked for {required} but onnxruntime fell back to {', '.join(self.providers)}", self.path
+                f"asked for {plan.required} but onnxruntime fell back to {', '.join(self.providers)}", self.path
             )
-        if required is None:
+        if plan.required is None:
             log.info("%s: running on %s", self.path, ", ".join(self.providers))
+        first = self.providers[0] if self.providers else _CPU
+        self.io_binding: bool = first in _CUDA_DEVICE_PROVIDERS if io_binding is None else bool(io_binding)
+        device_id = int(dict(zip(plan.providers, plan.provider_options)).get(first, {}).get("device_id", "0"))
+        self._output_device = ("cuda", device_id) if first in _CUDA_DEVICE_PROVIDERS else ("cpu", 0)
         self._check_contract()
         self.metadata: Mapping[str, str] = MappingProxyType(dict(self._session.get_modelmeta().custom_metadata_map))
         self.pad_multiple = self._int_metadata("pad_multiple")
@@ -93,6 +178,33 @@ class StereoSession:
             if value is not None and value != expected:
                 raise ModelError(f"metadata {key} is {value!r}; this runtime feeds {expected!r}", self.path)
 
+    def _create(self, options: ort.SessionOptions, plan: ProviderPlan) -> ort.InferenceSession:
+        """The session, with onnxruntime's own fallback off: it prints to stdout and, at run time, silently
+        switches to CPU behind ``self.providers``. An accelerator that cannot start is told apart from a bad
+        model by building the CPU session alone."""
+        def make(providers: list[str], provider_options: list[dict[str, str]]) -> ort.InferenceSession:
+            session = ort.InferenceSession(str(self.path), sess_options=options, providers=providers,
+                                           provider_options=provider_options, enable_fallback=0)
+            session.disable_fallback()  # for onnxruntime versions that ignore the keyword
+            return session
+
+        try:
+            return make(plan.providers, plan.provider_options)
+        except Exception as e:  # onnxruntime raises its own pybind types (InvalidProtobuf, Fail, ...)
+            error = e
+        if plan.providers != [_CPU]:
+            try:
+                session = make([_CPU], [{}])
+            except Exception:
+                pass  # the model itself is bad: report the first error below
+            else:
+                accelerators = ", ".join(p for p in plan.providers if p != _CPU)
+                if plan.required is not None:
+                    raise ProviderError(f"{accelerators} could not start ({_first_line(error)})", self.path)
+                log.warning("%s: %s could not start (%s); running on CPU", self.path, accelerators,
+                            _first_line(error))
+                return session
+        raise ModelError(f"onnxruntime cannot load the model ({_first_line(error)})", self.path) from None
     @property
     def model_name(self) -> str | None:
         return self.metadata.get("model_name")
@@ -125,7 +237,8 @@ class StereoSession:
         return value
 
     def warmup(self, height: int, width: int) -> None:
-        """One run at this size so the first real frame does not pay for allocation and kernel selection."""
+        """One run at this (padded) network size, so the first real frame does not pay for allocation, cuDNN's
+        algorithm search or a TensorRT engine build at that shape. Without it the first ``run`` pays instead."""
         zeros = np.zeros((1, 3, height, width), dtype=np.float32)
         self.run(zeros, zeros)
 
@@ -139,13 +252,27 @@ class StereoSession:
         if left.shape != right.shape:
             raise InferenceError(f"left {left.shape} and right {right.shape} differ")
         try:
-            (disparity,) = self._session.run([OUTPUT_NAME], {"left": left, "right": right})
+            if self.io_binding:
+                disparity = self._run_with_iobinding(left, right)
+            else:
+                (disparity,) = self._session.run([OUTPUT_NAME], {"left": left, "right": right})
         except Exception as e:
             raise InferenceError(f"onnxruntime run failed ({_first_line(e)})", self.path) from None
         expected = (left.shape[0], 1, left.shape[2], left.shape[3])
         if disparity.shape != expected:
             raise InferenceError(f"model returned disparity of shape {disparity.shape}, expected {expected}", self.path)
         return disparity.astype(np.float32, copy=False)
+
+    def _run_with_iobinding(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        # A new binding per call: an IOBinding holds its inputs and outputs, so one shared binding would mix up
+        # concurrent calls. Binding the output to the device lets the provider write it where it computes it; the
+        # one copy to the host comes after the run, not as a host allocation inside it.
+        binding = self._session.io_binding()
+        binding.bind_cpu_input("left", np.ascontiguousarray(left))
+        binding.bind_cpu_input("right", np.ascontiguousarray(right))
+        binding.bind_output(OUTPUT_NAME, *self._output_device)
+        self._session.run_with_iobinding(binding)
+        return binding.copy_outputs_to_cpu()[0]
 
 
 def _check_file(path: Path) -> None:

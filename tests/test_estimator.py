@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from rresm_infer import DepthEstimator, StereoResult
-from rresm_infer.errors import ImageError, InferenceError, ModelError
+from rresm_infer.errors import CalibrationError, ImageError, InferenceError, ModelError
 from rresm_infer.rectification import StereoRectifier
 
 
@@ -106,6 +106,92 @@ def test_no_default_model(monkeypatch, tmp_path):
     monkeypatch.setattr(session, "models_folder", lambda: tmp_path)
     with pytest.raises(ModelError, match="no default model is installed"):
         DepthEstimator()
+
+
+@pytest.fixture
+def warmups(monkeypatch):
+    """The (height, width) of every session warm-up, in order."""
+    from rresm_infer.session import StereoSession
+
+    seen = []
+    real = StereoSession.warmup
+    monkeypatch.setattr(StereoSession, "warmup", lambda self, h, w: seen.append((h, w)) or real(self, h, w))
+    return seen
+
+
+def test_warmup_uses_the_calibration_size(constant_model, toy_calibration, warmups):
+    est = DepthEstimator(constant_model, toy_calibration, warmup=True)
+    assert warmups == [(48, 64)] and list(est._rectifiers) == [(64, 48)]  # network run and maps built
+    est.warmup()  # on request, later
+    assert warmups == [(48, 64)] * 2
+    with pytest.raises(ImageError, match="warm-up size is 64x40 but the calibration toy is for 64x48"):
+        est.warmup((40, 64))
+
+
+def test_warmup_without_a_size_is_an_error(constant_model, toy_calibration, warmups):
+    """SCARED's yaml records no image size: warm-up must say so, not silently skip."""
+    import dataclasses
+
+    no_size = dataclasses.replace(toy_calibration, image_size=None)
+    with pytest.raises(CalibrationError, match="calibration toy has no image size; pass .height, width."):
+        DepthEstimator(constant_model, no_size, warmup=True)
+    with pytest.raises(CalibrationError, match="no calibration was given"):
+        DepthEstimator(constant_model, warmup=True)
+    est = DepthEstimator(constant_model, no_size)  # no warm-up asked: the first predict pays it
+    assert warmups == []
+    with pytest.raises(CalibrationError):
+        est.warmup()
+    est.warmup((48, 64))
+    assert warmups == [(48, 64)] and (64, 48) in est._rectifiers
+
+
+def test_warmup_size_is_the_padded_network_size(constant_model, warmups):
+    DepthEstimator(constant_model, warmup_size=(30, 50))  # implies warmup=True
+    DepthEstimator(constant_model, warmup_size=(48, 64), scale=0.5)
+    assert warmups == [(32, 56), (24, 32)]
+    for bad in [(0, 64), (48,), (48.0, 64), "48x64"]:
+        with pytest.raises(ValueError, match="height, width"):
+            DepthEstimator(constant_model, warmup_size=bad)
+
+
+def test_gpu_options_reach_the_session(constant_model, monkeypatch, tmp_path):
+    from rresm_infer import session as session_mod
+
+    import onnxruntime as ort
+
+    calls = []
+    real = ort.InferenceSession
+
+    class OnTensorRT:  # a CPU session that reports TensorRT, as a GPU machine would
+        def __init__(self, path, sess_options=None, providers=None, provider_options=None, **kwargs):
+            calls.append((providers, provider_options))
+            self._real = real(path, sess_options=sess_options, providers=["CPUExecutionProvider"])
+
+        def get_providers(self):
+            return ["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"]
+
+        def __getattr__(self, name):
+            return getattr(self._real, name)
+
+    monkeypatch.setattr(session_mod.ort, "get_available_providers",
+                        lambda: ["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"])
+    monkeypatch.setattr(session_mod.ort, "InferenceSession", OnTensorRT)
+    est = DepthEstimator(constant_model, providers="tensorrt", trt_fp16_enable=False,
+                         trt_engine_cache_path=tmp_path / "engines")
+    ((providers, options),) = calls
+    assert providers[0] == "TensorrtExecutionProvider"
+    assert options[0]["trt_fp16_enable"] == "False" and options[0]["trt_engine_cache_path"] == str(tmp_path / "engines")
+    assert est.session.io_binding  # on by default on the GPU providers
+
+
+def test_io_binding_estimator_matches_plain(red_model, toy_calibration):
+    left, right = image(8), image(9)
+    plain = DepthEstimator(red_model, toy_calibration).predict(left, right)
+    est = DepthEstimator(red_model, toy_calibration, io_binding=True)
+    assert est.session.io_binding
+    bound = est.predict(left, right)
+    np.testing.assert_array_equal(bound.disparity, plain.disparity)
+    np.testing.assert_array_equal(bound.depth, plain.depth)
 
 
 def test_warmup_and_argument_checks(constant_model, toy_calibration):

@@ -95,24 +95,173 @@ def test_explicit_cuda_without_cuda_is_a_provider_error(model_factory):
         resolve_providers("gpu")
 
 
-def test_fallback_after_creation_is_a_provider_error(model_factory, monkeypatch):
-    """onnxruntime may accept CUDA and still build the session on CPU (missing libcudnn): that must not pass."""
+CPU, CUDA, TRT = "CPUExecutionProvider", "CUDAExecutionProvider", "TensorrtExecutionProvider"
+GPU_BUILD = [TRT, CUDA, CPU]  # what onnxruntime-gpu lists, TensorRT libraries installed or not
+
+
+class Reporting:
+    """A real CPU session that reports other providers: what onnxruntime does when it quietly falls back."""
+
+    def __init__(self, session, providers):
+        self._real, self._providers = session, list(providers)
+
+    def get_providers(self):
+        return self._providers
+
+    def __getattr__(self, name):
+        return getattr(self._real, name)
+
+
+def fake_onnxruntime(monkeypatch, available=GPU_BUILD, reports=None, fail_on=()):
+    """Fake a GPU build: available providers, and an InferenceSession that records its arguments, builds on CPU,
+    raises RuntimeError when asked for a provider in ``fail_on``, and reports ``reports`` (default: what it got)."""
     import onnxruntime as ort
 
-    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
+    calls = []
     real = ort.InferenceSession
-    monkeypatch.setattr(session_mod.ort, "InferenceSession",
-                        lambda path, sess_options=None, providers=None: real(path, sess_options=sess_options,
-                                                                             providers=["CPUExecutionProvider"]))
+
+    def make(path, sess_options=None, providers=None, provider_options=None, **kwargs):
+        calls.append(dict(providers=list(providers), provider_options=provider_options, **kwargs))
+        if any(p in fail_on for p in providers):
+            raise RuntimeError("CUDA failure 100: no CUDA-capable device is detected")
+        session = real(path, sess_options=sess_options, providers=[CPU])
+        return Reporting(session, providers if reports is None else reports)
+
+    monkeypatch.setattr(session_mod.ort, "get_available_providers", lambda: list(available))
+    monkeypatch.setattr(session_mod.ort, "InferenceSession", make)
+    return calls
+
+
+def test_fallback_after_creation_is_a_provider_error(model_factory, monkeypatch):
+    """onnxruntime may accept CUDA and still build the session on CPU (missing libcudnn): that must not pass."""
+    fake_onnxruntime(monkeypatch, reports=[CPU])
     with pytest.raises(ProviderError, match="fell back to CPUExecutionProvider"):
+        StereoSession(model_factory(c=1.0), providers="cuda")
+    with pytest.raises(ProviderError, match="asked for TensorrtExecutionProvider but onnxruntime fell back to CUDA"):
+        fake_onnxruntime(monkeypatch, reports=[CUDA, CPU])
+        StereoSession(model_factory(c=1.0), providers="tensorrt")
+
+
+def test_auto_takes_what_it_gets_and_logs_it(model_factory, monkeypatch, caplog):
+    caplog.set_level("INFO", logger="rresm_infer.session")
+    fake_onnxruntime(monkeypatch, reports=[CPU])
+    assert StereoSession(model_factory(c=1.0), providers="auto").providers == (CPU,)
+    assert any("running on CPUExecutionProvider" in r.getMessage() for r in caplog.records)
+
+
+def test_accelerator_that_cannot_start(model_factory, monkeypatch, caplog):
+    """No GPU on a GPU build: CUDA fails at creation. "auto" says so and runs on CPU; "cuda" is an error."""
+    calls = fake_onnxruntime(monkeypatch, fail_on=(CUDA,))
+    s = StereoSession(model_factory(c=1.0), providers="auto")
+    assert s.providers == (CPU,) and not s.io_binding
+    assert any("CUDAExecutionProvider could not start" in r.getMessage() and r.levelname == "WARNING"
+               for r in caplog.records)
+    assert [c["providers"] for c in calls] == [[CUDA, CPU], [CPU]]
+    assert all(c["enable_fallback"] == 0 for c in calls)  # onnxruntime's own fallback prints to stdout
+    with pytest.raises(ProviderError, match="CUDAExecutionProvider could not start .CUDA failure 100"):
         StereoSession(model_factory(c=1.0), providers="cuda")
 
 
+def test_bad_model_with_cuda_available_is_a_model_error(tmp_path, monkeypatch):
+    fake_onnxruntime(monkeypatch)
+    bad = tmp_path / "text.onnx"
+    bad.write_bytes(b"this is not an onnx model at all, just some text\n" * 4)
+    with pytest.raises(ModelError, match="cannot load the model"):
+        StereoSession(bad, providers="auto")
+
+
 def test_resolve_providers_lists():
-    assert resolve_providers("cpu") == (["CPUExecutionProvider"], "CPUExecutionProvider")
-    assert resolve_providers(["cpu"])[0] == ["CPUExecutionProvider"]
-    auto, required = resolve_providers("auto")
-    assert required is None and auto[-1] == "CPUExecutionProvider"
+    assert resolve_providers("cpu") == ([CPU], [{}], CPU)
+    assert resolve_providers(["cpu"]).providers == [CPU]
+    auto = resolve_providers("auto")
+    assert auto.required is None and auto.providers[-1] == CPU
+
+
+def test_auto_is_cuda_never_tensorrt():
+    plan = resolve_providers("auto", available=GPU_BUILD)
+    assert plan.providers == [CUDA, CPU] and plan.required is None
+    assert plan.provider_options[0]["cudnn_conv_algo_search"] == "EXHAUSTIVE"
+    assert resolve_providers("auto", available=[TRT, CPU]).providers == [CPU]
+    assert resolve_providers("auto", available=["AzureExecutionProvider", CPU]).providers == [CPU]
+
+
+def test_cuda_plan():
+    plan = resolve_providers("cuda", available=GPU_BUILD)
+    assert plan.providers == [CUDA, CPU] and plan.required == CUDA
+    assert plan.provider_options == [
+        {"device_id": "0", "cudnn_conv_algo_search": "EXHAUSTIVE", "arena_extend_strategy": "kSameAsRequested"}, {}]
+
+
+def test_tensorrt_plan_fp16_and_engine_cache(tmp_path):
+    from pathlib import Path
+
+    plan = resolve_providers("tensorrt", available=GPU_BUILD)
+    assert plan.providers == [TRT, CUDA, CPU] and plan.required == TRT
+    trt = plan.provider_options[0]
+    default_cache = str(Path.home() / ".cache" / "rresm_infer" / "trt")
+    assert trt["trt_fp16_enable"] == "True" and trt["trt_engine_cache_enable"] == "True"
+    assert trt["trt_engine_cache_path"] == default_cache == trt["trt_timing_cache_path"]
+    assert plan.provider_options[1]["cudnn_conv_algo_search"] == "EXHAUSTIVE"  # the CUDA fallback keeps its own
+    custom = resolve_providers("tensorrt", trt_fp16_enable=False, trt_engine_cache_path=tmp_path / "engines",
+                               available=GPU_BUILD).provider_options[0]
+    assert custom["trt_fp16_enable"] == "False" and custom["trt_engine_cache_path"] == str(tmp_path / "engines")
+    with pytest.raises(ProviderError, match="TensorrtExecutionProvider is not available"):
+        resolve_providers("tensorrt", available=[CUDA, CPU])
+
+
+def test_explicit_list_with_options():
+    plan = resolve_providers([("cuda", {"device_id": 1}), "cpu"], available=GPU_BUILD)
+    assert plan.providers == [CUDA, CPU] and plan.required == CUDA
+    assert plan.provider_options[0]["device_id"] == "1"  # the caller's option wins ...
+    assert plan.provider_options[0]["cudnn_conv_algo_search"] == "EXHAUSTIVE"  # ... over the SDK's, key by key
+
+
+def test_session_hands_the_plan_to_onnxruntime(model_factory, monkeypatch, tmp_path):
+    calls = fake_onnxruntime(monkeypatch)
+    cache = tmp_path / "deep" / "trt"
+    s = StereoSession(model_factory(c=1.0), providers="tensorrt", trt_fp16_enable=False, trt_engine_cache_path=cache)
+    (call,) = calls
+    assert call["providers"] == [TRT, CUDA, CPU]
+    assert call["provider_options"] == resolve_providers(
+        "tensorrt", trt_fp16_enable=False, trt_engine_cache_path=cache, available=GPU_BUILD).provider_options
+    assert cache.is_dir()  # made before onnxruntime needs it
+    assert s.providers[0] == TRT and s.io_binding and s._output_device == ("cuda", 0)
+
+
+def test_io_binding_matches_plain_run(model_factory, monkeypatch):
+    path = model_factory(a=3.0, b=-2.0, c=0.5)
+    plain, bound = StereoSession(path, providers="cpu"), StereoSession(path, providers="cpu", io_binding=True)
+    assert not plain.io_binding and bound.io_binding and bound._output_device == ("cpu", 0)
+    used = []
+    real = bound._session.run_with_iobinding
+    monkeypatch.setattr(bound._session, "run_with_iobinding", lambda b, *a: used.append(b) or real(b, *a))
+    for seed in range(3):
+        left, right = batch(seed, 32, 40), batch(10 + seed, 32, 40)
+        np.testing.assert_array_equal(bound.run(left, right), plain.run(left, right))
+    np.testing.assert_array_equal(bound.run(batch(7)[:, :, ::-1], batch(8)), plain.run(batch(7)[:, :, ::-1], batch(8)))
+    assert len(used) == 4
+    with pytest.raises(InferenceError, match="multiples of 8"):
+        bound.run(batch(0, 15, 24), batch(1, 15, 24))
+
+
+def test_io_binding_concurrent_runs_match_serial(model_factory):
+    s = StereoSession(model_factory(a=2.0, b=1.0), intra_op_threads=1, io_binding=True)
+    inputs = [(batch(i), batch(100 + i)) for i in range(16)]
+    serial = [s.run(l, r) for l, r in inputs]
+    results = [None] * len(inputs)
+    start = threading.Barrier(len(inputs))
+
+    def work(i):
+        start.wait()
+        results[i] = s.run(*inputs[i])
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(inputs))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for a, b in zip(serial, results):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_concurrent_runs_match_serial(model_factory):
