@@ -54,8 +54,14 @@ def quantize_file(
     pairs: int = 8,
     size: tuple[int, int] = (256, 320),
     op_types: tuple[str, ...] = ("Conv",),
+    min_out_channels: int = 8,
 ) -> None:
-    """Write the int8 QDQ version of ``src`` to ``dst``, calibrated on ``pairs`` synthetic pairs of ``size`` (h, w)."""
+    """Write the int8 QDQ version of ``src`` to ``dst``, calibrated on ``pairs`` synthetic pairs of ``size`` (h, w).
+
+    Convs with fewer than ``min_out_channels`` outputs stay float: onnxruntime's QLinearConv has no blocked kernel
+    for them (the 3-D 16 -> 1 regression conv took 3x its float time), and they are the ones that write the
+    disparity logits and the refinement residual, where 8 bits cost the most accuracy.
+    """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
@@ -65,19 +71,32 @@ def quantize_file(
         # taken on the tensors that will actually be quantised.
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+        graph = onnx.load(str(pre))
+        for i, node in enumerate(graph.graph.node):  # exclusion goes by node name: every node needs one
+            node.name = node.name or f"{node.op_type}_{i}"
+        onnx.save(graph, str(pre))
+        kept_float = narrow_convs(graph, min_out_channels)
         quantize_static(
             str(pre), str(dst), _Reader(feeds),
             quant_format=QuantFormat.QDQ, op_types_to_quantize=list(op_types), per_channel=True,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax,
-            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
+            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True}, nodes_to_exclude=kept_float,
         )
     model = onnx.load(str(dst))
     source = {p.key: p.value for p in onnx.load(str(src), load_external_data=False).metadata_props}
     del model.metadata_props[:]
     for key, value in {**source, "precision": "int8-qdq", "quantized_ops": ",".join(op_types),
-                       "calibration": f"{pairs} synthetic pairs {size[0]}x{size[1]}"}.items():
+                       "calibration": f"{pairs} synthetic pairs {size[0]}x{size[1]}",
+                       "float_convs": str(len(kept_float))}.items():
         model.metadata_props.append(onnx.StringStringEntryProto(key=key, value=value))
     onnx.save(model, str(dst))
+
+
+def narrow_convs(model: onnx.ModelProto, min_out_channels: int) -> list[str]:
+    """Names of the Conv nodes whose weight initializer has fewer than ``min_out_channels`` output channels."""
+    shapes = {t.name: tuple(t.dims) for t in model.graph.initializer}
+    return [n.name for n in model.graph.node
+            if n.op_type == "Conv" and len(n.input) > 1 and n.input[1] in shapes and shapes[n.input[1]][0] < min_out_channels]
 
 
 def real_pairs(data: Path) -> list[tuple[str, Path, Path, Path | None]]:
@@ -117,12 +136,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--pairs", type=int, default=8, help="calibration pairs (default 8)")
     p.add_argument("--size", default="256x320", help="calibration size HxW, multiples of 32 (default 256x320)")
     p.add_argument("--ops", default="Conv", help="comma-separated op types to quantise (default Conv)")
+    p.add_argument("--min-out-channels", type=int, default=8, help="Convs with fewer outputs stay float (default 8)")
     p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     p.add_argument("--compare-only", action="store_true", help="do not quantise; compare DST against SRC")
     args = p.parse_args(argv)
     if not args.compare_only:
         h, w = (int(v) for v in args.size.lower().split("x"))
-        quantize_file(args.src, args.dst, args.pairs, (h, w), tuple(args.ops.split(",")))
+        quantize_file(args.src, args.dst, args.pairs, (h, w), tuple(args.ops.split(",")), args.min_out_channels)
         print(f"wrote {args.dst}")
     rows = disparity_change(args.src, args.dst, args.data)
     if not rows:

@@ -49,6 +49,12 @@ def test_quantized_graph_keeps_contract_and_is_close(tmp_path):
     assert {"QuantizeLinear", "DequantizeLinear"} <= ops
     meta = {p.key: p.value for p in model.metadata_props}
     assert meta["precision"] == "int8-qdq" and meta["pad_multiple"] == "32" and meta["model_name"] == "toy"
+    # The 8 -> 1 output conv stays float (narrow convs: slow as QLinearConv and where 8 bits hurt); the 6 -> 8 one
+    # reads its weights through a DequantizeLinear.
+    assert meta["float_convs"] == "1"
+    convs = {n.input[1]: n for n in model.graph.node if n.op_type == "Conv"}
+    assert "w2" in convs and "w1x" not in convs
+    assert any(n.op_type == "DequantizeLinear" and n.output[0] in convs for n in model.graph.node)
     session = StereoSession(dst, providers="cpu")  # the SDK's contract checks accept it
     feeds = next(calibration_pairs(1, 64, 96, seed=5))
     got = session.run(feeds["left"], feeds["right"])
