@@ -161,6 +161,9 @@ def train(args: argparse.Namespace) -> Path:
         if "optimizer" in ckpt:  # a latest.pt: continue where it stopped
             optimizer.load_state_dict(ckpt["optimizer"])
             start_step = int(ckpt["step"])
+            # Adam's moments carry over, the learning rate is this command's: that is how a run is stepped down.
+            for group, fresh in zip(optimizer.param_groups, model.parameter_groups(args.lr)):
+                group["lr"] = fresh["lr"]
     ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None) if distributed else model
 
     bf16 = args.bf16 == "on" or (args.bf16 == "auto" and device.type == "cpu" and bf16_autocast_helps())
@@ -175,6 +178,13 @@ def train(args: argparse.Namespace) -> Path:
 
     log_path = out / "log.csv"
     new_log = not log_path.exists() or start_step == 0
+    if not new_log and rank == 0:
+        # Rows past the checkpoint were logged by a run that stopped before saving again: they are redone now.
+        with open(log_path, newline="") as f:
+            rows = list(csv.reader(f))
+        kept = rows[:1] + [r for r in rows[1:] if r and int(r[0]) <= start_step]
+        with open(log_path, "w", newline="") as f:
+            csv.writer(f).writerows(kept)
     log = open(log_path, "w" if new_log else "a", newline="")
     writer = csv.writer(log)
     if new_log and rank == 0:

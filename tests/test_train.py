@@ -56,9 +56,16 @@ def test_checkpoint_resume_and_log(tmp_path):
     train_main(_train_args(tmp_path, 2))
     ckpt = load_checkpoint(tmp_path / "latest.pt")
     assert ckpt["step"] == 2 and "optimizer" in ckpt
-    train_main(_train_args(tmp_path, 3) + ["--resume", str(tmp_path / "latest.pt")])
-    assert load_checkpoint(tmp_path / "model.pt")["step"] == 3
+    with open(tmp_path / "log.csv", "a") as f:  # a row a killed run wrote after its last checkpoint
+        f.write("3,9.0,9.0,9.0,9.0,0.001,1.0,\n")
+    train_main(_train_args(tmp_path, 3) + ["--resume", str(tmp_path / "latest.pt"), "--lr", "2.5e-4"])
+    resumed = load_checkpoint(tmp_path / "latest.pt")
+    assert resumed["step"] == 3 and load_checkpoint(tmp_path / "model.pt")["step"] == 3
+    # The resuming command's learning rate wins over the checkpoint's (encoder group at its 0.3 x scale).
+    lrs = [g["lr"] for g in resumed["optimizer"]["param_groups"]]
+    assert lrs[0] == pytest.approx(2.5e-4) and lrs[1] == pytest.approx(2.5e-4 * get_config("rresm_small").encoder_lr_scale)
     rows = (tmp_path / "log.csv").read_text().strip().splitlines()
+    assert rows[-1].split(",")[5] == "0.00025"
     assert rows[0].startswith("step,loss") and [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"]
     assert rows[2].split(",")[-1] != ""  # validation EPE at step 2
 
