@@ -310,6 +310,8 @@ def run_benchmark(
     rows: list[RowSpec], sizes: tuple[tuple[int, int], ...], repeats: int, warmup: int, memory: bool,
     log: Callable[[str], None] = lambda s: None,
 ) -> dict:
+    import onnx
+
     from .flops import count_flops
 
     results, matmul = [], []
@@ -329,13 +331,17 @@ def run_benchmark(
             matmul.append(matmul_gflops())
             log(f"{h}x{w}: round {r + 1}/{repeats}")
         del paths
-        ph, pw = -(-h // 32) * 32, -(-w // 32) * 32
         flops_cache: dict[str, int] = {}
         for spec in rows:
             stats = {k: summary([s[k] for s in samples[spec.name]]) for k in (*STAGES, "total")}
             flops = None
             if spec.kind != "sgbm" and spec.model:
-                flops = flops_cache.setdefault(spec.model, count_flops(spec.model, ph, pw)["total"])
+                if spec.model not in flops_cache:
+                    # Counted at the size the estimator feeds the graph: padded to the model's own pad_multiple.
+                    props = {p.key: p.value for p in onnx.load(spec.model, load_external_data=False).metadata_props}
+                    m = int(props.get("pad_multiple", "1"))
+                    flops_cache[spec.model] = count_flops(spec.model, -(-h // m) * m, -(-w // m) * m)["total"]
+                flops = flops_cache[spec.model]
             row = {"size": [h, w], "path": spec.name, "stages_ms": {k: stats[k] for k in STAGES}, "total_ms": stats["total"],
                    "flops": flops, "gflops_per_s": flops / stats["inference"]["median"] / 1e6 if flops else None,
                    "peak_rss_mb": peak_memory_mb(spec, w, h) if memory else None}

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,43 +23,105 @@ from .formats import IMAGE_SUFFIXES
 PROG = "rresm-infer"
 EXIT_ERROR = 2
 EXIT_INTERNAL = 1
+PROVIDERS = ("auto", "cpu", "cuda", "tensorrt")
 
 Pair = tuple[str, "np.ndarray | Path", "np.ndarray | Path", str, str]  # stem, left, right, left name, right name
 
 
-class _OneLineErrors(click.Command):
-    """Turns usage errors and SDK errors into the one-line message and exit status 2, never a traceback."""
+class OneLineErrors(click.Command):
+    """Turns usage errors and SDK errors into the one-line message and exit status 2, never a traceback.
+
+    ``prog`` names the command in the message; other commands (rresm-eval) subclass this with their own name.
+    """
+
+    prog = PROG
 
     def main(self, *args, **kwargs):  # type: ignore[override]
         kwargs["standalone_mode"] = False
         try:
             rc = super().main(*args, **kwargs)
         except click.exceptions.Abort:
-            click.echo(f"{PROG}: error: aborted", err=True)
+            click.echo(f"{self.prog}: error: aborted", err=True)
             sys.exit(130)
         except click.ClickException as e:
-            _fail(e.format_message())
+            _fail(e.format_message(), prog=self.prog)
         except RRESMError as e:
-            _fail(str(e))
+            _fail(str(e), prog=self.prog)
         except OSError as e:
-            _fail(f"{e.filename}: {e.strerror}" if e.filename else str(e))
+            _fail(f"{e.filename}: {e.strerror}" if e.filename else str(e), prog=self.prog)
         except ValueError as e:  # the API's argument checks (e.g. an option value it refuses)
-            _fail(str(e))
+            _fail(str(e), prog=self.prog)
         except Exception as e:
             if os.environ.get("RRESM_INFER_TRACEBACK"):
                 raise
             _fail(f"{type(e).__name__}: {e} (a bug; RRESM_INFER_TRACEBACK=1 shows where)", "internal error",
-                  EXIT_INTERNAL)
+                  EXIT_INTERNAL, prog=self.prog)
         sys.exit(rc if isinstance(rc, int) else 0)
 
 
-def _fail(message: str, label: str = "error", status: int = EXIT_ERROR) -> None:
-    click.echo(f"{PROG}: {label}: {' '.join(message.split())}", err=True)
+def _fail(message: str, label: str = "error", status: int = EXIT_ERROR, prog: str = PROG) -> None:
+    click.echo(f"{prog}: {label}: {' '.join(message.split())}", err=True)
     sys.exit(status)
+
+
+def check_alpha(ctx: click.Context | None, param: click.Parameter | None, value: float) -> float:
+    """stereoRectify's alpha: -1 (OpenCV's default scaling) or a blend in [0, 1]; anything else is a usage error
+    rather than a silently odd rectification."""
+    if value != -1 and not 0 <= value <= 1:
+        raise click.BadParameter(f"{value:g} is not -1 or in 0..1", ctx=ctx, param=param)
+    return value
 
 
 def _images_in(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+# Words that tell the two views apart in otherwise equal file names: (left, right), matched case-insensitively as a
+# whole word of the stem (words are runs of letters and digits), e.g. Left_Image/Right_Image, 001_L/001_R, im0/im1.
+SIDE_TOKENS = (("left", "right"), ("l", "r"), ("0", "1"), ("im0", "im1"))
+_WORD = re.compile(r"[A-Za-z0-9]+")
+
+
+def _side_key(stem: str, side: int) -> str:
+    """``stem`` without its last ``side`` token (0 = left, 1 = right) and one separator beside it."""
+    tokens = {pair[side] for pair in SIDE_TOKENS}
+    for word in reversed(list(_WORD.finditer(stem))):
+        if word.group().lower() in tokens:
+            start, end = word.span()
+            if start > 0:
+                start -= 1  # the separator before the token ...
+            elif end < len(stem):
+                end += 1  # ... or, at the start of the name, the one after it
+            return stem[:start] + stem[end:]
+    return stem
+
+
+def pair_by_name(lefts: list[Path], rights: list[Path]) -> list[tuple[Path, Path]]:
+    """Pair two folders' images by name, in the left folder's sorted order.
+
+    Equal stems pair when both folders hold the same set of stems; otherwise stems pair once a left/right token
+    (:data:`SIDE_TOKENS`) is taken out of each. Same-name pairing comes first because the token rule would misread
+    folders that both hold ``x_0`` and ``x_1``. A file without a partner, or two files that would pair alike, is an
+    error naming the file: pairing by position would silently match the wrong views.
+    """
+    same = {p.stem for p in lefts} == {p.stem for p in rights}
+    keyed: list[dict[str, Path]] = []
+    for side, files in enumerate((lefts, rights)):
+        by_key: dict[str, Path] = {}
+        for path in files:
+            key = path.stem if same else _side_key(path.stem, side)
+            if key in by_key:
+                raise ImageError(f"would pair under the same name {key!r} as {by_key[key].name}", path)
+            by_key[key] = path
+        keyed.append(by_key)
+    left_keys, right_keys = keyed
+    unmatched = [(p, "right") for k, p in left_keys.items() if k not in right_keys]
+    unmatched += [(p, "left") for k, p in right_keys.items() if k not in left_keys]
+    if unmatched:
+        path, other = unmatched[0]
+        more = f" ({len(unmatched) - 1} more unmatched)" if len(unmatched) > 1 else ""
+        raise ImageError(f"no {other} image has a matching name{more}", path)
+    return [(path, right_keys[key]) for key, path in left_keys.items()]
 
 
 def collect_pairs(left: Path, right: Path | None, stacked: str | None) -> tuple[int | None, Iterator[Pair]]:
@@ -77,12 +140,11 @@ def collect_pairs(left: Path, right: Path | None, stacked: str | None) -> tuple[
         lefts, rights = _images_in(left), _images_in(right)
         if not lefts:
             raise ImageError("no images in folder", left)
-        if len(lefts) != len(rights):
-            raise ImageError(f"{len(lefts)} images in {left} but {len(rights)} in this folder", right)
         stems = [p.stem for p in lefts]
         if len(set(stems)) != len(stems):
             raise ImageError("two left images share a stem; outputs would overwrite each other", left)
-        return len(lefts), iter((l.stem, l, r, str(l), str(r)) for l, r in zip(lefts, rights))
+        pairs = pair_by_name(lefts, rights)
+        return len(pairs), iter((l.stem, l, r, str(l), str(r)) for l, r in pairs)
     if is_video(left) and is_video(right):
         return None, _video_pairs(iter_stereo_video(left, right), left)
     return 1, iter([(left.stem, left, right, str(left), str(right))])
@@ -94,7 +156,7 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
         yield f"{video.stem}_{index:06d}", l, r, name, name
 
 
-@click.command(cls=_OneLineErrors, context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=OneLineErrors, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("left", type=click.Path(path_type=Path))
 @click.argument("right", type=click.Path(path_type=Path), required=False)
 @click.option("--calib", type=click.Path(path_type=Path), help="Stereo calibration (SCARED yaml or JSON). "
@@ -102,8 +164,9 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
 @click.option("-o", "--output", type=click.Path(path_type=Path), default=Path("rresm_out"), show_default=True,
               help="Output folder.")
 @click.option("--model", type=click.Path(path_type=Path), help="ONNX model (default: the installed one).")
-@click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto", show_default=True)
-@click.option("--alpha", type=float, default=-1.0, show_default=True, help="stereoRectify alpha (-1, or 0..1).")
+@click.option("--provider", type=click.Choice(PROVIDERS), default="auto", show_default=True)
+@click.option("--alpha", type=float, default=-1.0, show_default=True, callback=check_alpha,
+              help="stereoRectify alpha (-1, or 0..1).")
 @click.option("--scale", type=click.FloatRange(0, 1, min_open=True), default=1.0, show_default=True,
               help="Run the network at this fraction of the resolution.")
 @click.option("--focal-px", type=float,
@@ -118,7 +181,10 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
               help="LEFT is one video with both views per frame (vertical: left on top, as SCARED rgb.mp4).")
 def main(left, right, calib, output, model, provider, alpha, scale, focal_px, baseline_mm, as_json,
          save_rectified, ply, no_alignment_check, stacked) -> None:
-    """Depth in millimetres from a stereo endoscope pair: LEFT RIGHT images, folders of images, or videos."""
+    """Depth in millimetres from a stereo endoscope pair: LEFT RIGHT images, folders of images, or videos.
+
+    Folders pair by file name: the same names on both sides, or names that differ only by a left/right word
+    (left/right, L/R, 0/1, im0/im1; e.g. Left_Image.png + Right_Image.png, 001_L.png + 001_R.png)."""
     from tqdm import tqdm
 
     from .estimator import DepthEstimator

@@ -1,9 +1,17 @@
-"""``rresm-eval``: score the RRESM model and the StereoSGBM reference on the same rectified pairs with GT disparity.
+"""``rresm-eval``: score the RRESM model and the StereoSGBM reference on the same pairs in the same run.
 
-Data: a folder in the plain layout (``left/ right/ disparity/`` and optionally ``occlusion/`` with 255 = occluded,
-paired by file stem), a Middlebury scene folder (``im0.png im1.png disp0GT.pfm [mask0nocc.png]``, mask 255 =
-non-occluded) or a folder of Middlebury scenes. Writes ``per_pair.csv`` (one row per pair and method) and
-``summary.json`` (per method, the mean of each metric over the pairs, every pair weighing the same).
+Data, one of:
+
+- rectified pairs with GT disparity: a folder in the plain layout (``left/ right/ disparity/`` and optionally
+  ``occlusion/`` with 255 = occluded, paired by file stem), a Middlebury scene folder (``im0.png im1.png disp0GT.pfm
+  [mask0nocc.png]``, mask 255 = non-occluded) or a folder of Middlebury scenes. Scored in disparity (px).
+- SCARED keyframes: one keyframe folder (``Left_Image.png Right_Image.png endoscope_calibration.yaml
+  left_depth_map.tiff``) or a folder holding ``dataset_N/keyframe_M/`` of them. The raw pairs go through the SDK's
+  rectify -> predict -> depth -> back-onto-the-original-grid path and are scored against the GT Z in mm (SCARED's
+  depth MAE: frames under 10 % GT coverage skipped, missing depth counted as an error, per keyframe then mean).
+
+Writes ``per_pair.csv`` (one row per pair or keyframe and method) and ``summary.json`` (per method, the mean of
+each metric over the pairs, every pair weighing the same).
 """
 from __future__ import annotations
 
@@ -11,11 +19,12 @@ import csv
 import io
 import json
 import math
+import re
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import click
 import cv2
@@ -23,19 +32,29 @@ import numpy as np
 from tqdm import tqdm
 
 from .baseline import SGBMConfig, sgbm_disparity
+from .cli import PROVIDERS, OneLineErrors, check_alpha
+from .depth import depth_from_disparity, valid_disparity
 from .errors import ImageError, InferenceError, RRESMError
-from .formats import atomic_write, list_folder_pairs, read_disparity
+from .formats import atomic_write, list_folder_pairs, read_disparity, read_uint16_png
 from .images import load_image
-from .metrics import DEFAULT_MAX_DISPARITY, DisparityMetrics, disparity_report
+from .metrics import DEFAULT_MAX_DISPARITY, DisparityMetrics, depth_coverage, depth_mae, disparity_report, scared_mae
+
+if TYPE_CHECKING:
+    from .estimator import DepthEstimator
 
 # (left BGR uint8 HxWx3, right BGR uint8 HxWx3) -> left-view disparity float HxW in px, NaN / <= 0 = no answer
 Predictor = Callable[[np.ndarray, np.ndarray], np.ndarray]
+# (raw left BGR, raw right BGR) -> Z (mm) on the original left grid, NaN = no answer
+DepthPredictor = Callable[[np.ndarray, np.ndarray], np.ndarray]
 Row = dict[str, str | float | int]
 MaskKind = Literal["occlusion", "nonoccluded"]  # which pixels the mask file marks with 255
 
 MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff")
 METRIC_NAMES = tuple(f.name for f in fields(DisparityMetrics))
 MIDDLEBURY_FILES = ("im0.png", "im1.png", "disp0GT.pfm")
+SCARED_LEFT, SCARED_RIGHT, SCARED_CALIBRATION = "Left_Image.png", "Right_Image.png", "endoscope_calibration.yaml"
+# The release's 3-D image first; a uint16 PNG of Z x 256 (0 = unknown) is what the SCARED toolkit writes from it.
+SCARED_GT = ("left_depth_map.tiff", "left_depth_map.png")
 
 
 @dataclass(frozen=True)
@@ -93,8 +112,9 @@ def find_pairs(data: Path) -> list[PairFiles]:
     scenes = [d for d in sorted(data.iterdir()) if d.is_dir() and _is_middlebury_scene(d)]
     if not scenes:
         raise ImageError(
-            "not an evaluation set: expected left/ right/ disparity/ or a Middlebury scene (im0.png im1.png "
-            "disp0GT.pfm)", data,
+            "not an evaluation set: expected left/ right/ disparity/, a Middlebury scene (im0.png im1.png "
+            f"disp0GT.pfm) or SCARED keyframes ({SCARED_LEFT} {SCARED_RIGHT} {SCARED_CALIBRATION} {SCARED_GT[0]})",
+            data,
         )
     return [_middlebury_pair(s) for s in scenes]
 
@@ -190,12 +210,18 @@ def _json_safe(value: object) -> object:
     return value
 
 
-def format_table(summary: Mapping[str, Mapping[str, float | int]]) -> str:
-    """A small fixed-width table of the headline numbers per method: EPE/Bad-3/D1/coverage over all GT pixels,
-    then over non-occluded ones (``nocEPEv``: EPE over answered pixels only), and milliseconds per pair."""
-    columns = (("EPE", "epe"), ("bad3", "bad3"), ("D1", "d1"), ("cov%", "coverage"),
-               ("nocEPE", "noc_epe"), ("nocBad3", "noc_bad3"), ("nocEPEv", "noc_epe_valid"), ("ms", "seconds"))
-    scale = {"coverage": 100.0, "seconds": 1000.0}
+DISPARITY_COLUMNS = (("EPE", "epe"), ("bad3", "bad3"), ("D1", "d1"), ("cov%", "coverage"), ("nocEPE", "noc_epe"),
+                     ("nocBad3", "noc_bad3"), ("nocEPEv", "noc_epe_valid"), ("ms", "seconds"))
+DEPTH_COLUMNS = (("MAE mm", "depth_mae_mm"), ("scored", "scored"), ("cov%", "coverage"), ("GT%", "gt_coverage"),
+                 ("ms", "seconds"))
+
+
+def format_table(summary: Mapping[str, Mapping[str, float | int]],
+                 columns: Sequence[tuple[str, str]] = DISPARITY_COLUMNS) -> str:
+    """A small fixed-width table of the headline numbers per method. Disparity sets: EPE/Bad-3/D1/coverage over all
+    GT pixels, then over non-occluded ones (``nocEPEv``: EPE over answered pixels only), and milliseconds per pair;
+    SCARED (``DEPTH_COLUMNS``): depth MAE, keyframes scored, coverage of the GT pixels, GT coverage, milliseconds."""
+    scale = {"coverage": 100.0, "gt_coverage": 100.0, "seconds": 1000.0}
     width = max(len("method"), *(len(m) for m in summary))
     lines = [f"{'method':<{width}} {'pairs':>5} " + " ".join(f"{h:>7}" for h, _ in columns)]
     for method, means in summary.items():
@@ -228,6 +254,171 @@ def select_pairs(data: Path, limit: int | None = None) -> list[PairFiles]:
     return pairs[:limit]
 
 
+@dataclass(frozen=True)
+class KeyframeFiles:
+    """Where one SCARED keyframe lives: its folder (images, calibration) and its GT depth file."""
+
+    name: str
+    folder: Path
+    gt: Path
+
+    @property
+    def calibration(self) -> Path:
+        return self.folder / SCARED_CALIBRATION
+
+
+@dataclass(frozen=True)
+class KeyframeSample:
+    """One loaded keyframe: the raw (distorted, unrectified) BGR pair and the GT Z (mm, NaN unknown) on its left
+    grid."""
+
+    name: str
+    left: np.ndarray
+    right: np.ndarray
+    gt_depth: np.ndarray
+    calibration: Path
+
+
+def _natural_key(path: Path) -> list[int | str]:
+    """dataset_2 before dataset_10."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.as_posix())]
+
+
+def find_keyframes(data: Path) -> list[KeyframeFiles]:
+    """SCARED keyframes: ``data`` itself, or the folders one or two levels below it (``dataset_N/keyframe_M``) that
+    hold a Left_Image.png; [] when there are none. Every keyframe must have its right image, calibration and GT."""
+    data = Path(data)
+    if not data.is_dir():
+        return []
+    if (data / SCARED_LEFT).is_file():
+        folders = [data]
+    else:
+        found = {p.parent for pattern in (f"*/{SCARED_LEFT}", f"*/*/{SCARED_LEFT}") for p in data.glob(pattern)}
+        folders = sorted(found, key=_natural_key)
+    keyframes = []
+    for folder in folders:
+        for needed in (SCARED_RIGHT, SCARED_CALIBRATION):
+            if not (folder / needed).is_file():
+                raise ImageError(f"SCARED keyframe without {needed}", folder)
+        gt = next((folder / g for g in SCARED_GT if (folder / g).is_file()), None)
+        if gt is None:
+            raise ImageError(f"SCARED keyframe without ground truth ({' or '.join(SCARED_GT)})", folder)
+        keyframes.append(KeyframeFiles(data.name if folder == data else folder.relative_to(data).as_posix(),
+                                       folder, gt))
+    return keyframes
+
+
+def read_gt_depth(path: Path) -> np.ndarray:
+    """GT Z (float32 mm, NaN unknown) from a SCARED 3-D image (HxWx3 float TIFF of X Y Z mm; NaN or 0 unknown) or a
+    uint16 PNG of Z x 256 (0 unknown)."""
+    if path.suffix.lower() == ".png":
+        return read_uint16_png(path)
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.ndim != 3 or raw.shape[2] != 3 or raw.dtype.kind != "f":
+        raise ImageError("expected an HxWx3 float TIFF of 3-D points (X Y Z mm)", path)
+    z = raw[..., 0].astype(np.float32)  # OpenCV hands 3-sample images over as B, G, R: the file's Z comes first
+    with np.errstate(invalid="ignore"):
+        z[~(np.isfinite(z) & (z > 0))] = np.nan  # the interpolated sequence TIFFs mark unknown with 0
+    return z
+
+
+def load_keyframe(files: KeyframeFiles) -> KeyframeSample:
+    """Read a keyframe's raw pair (BGR uint8) and GT depth, checking that their sizes agree."""
+    left, right = load_image(files.folder / SCARED_LEFT), load_image(files.folder / SCARED_RIGHT)
+    gt = read_gt_depth(files.gt)
+    height, width = left.shape[:2]
+    for path, shape in ((files.folder / SCARED_RIGHT, right.shape[:2]), (files.gt, gt.shape)):
+        if shape != (height, width):
+            raise ImageError(f"size {shape[1]}x{shape[0]} differs from the left image's {width}x{height}", path)
+    return KeyframeSample(files.name, left, right, gt, files.calibration)
+
+
+def depth_predictors(estimator: DepthEstimator, sgbm: SGBMConfig = SGBMConfig()) -> dict[str, DepthPredictor]:
+    """The model and SGBM (holes filled, and raw) as raw pair -> depth on the original left grid.
+
+    SGBM goes through the estimator's own rectifier, validity rule (rectified window, x - d >= 0, range) and depth
+    and resampling functions, so that the two methods differ in the matcher only.
+    """
+
+    def model(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        depth = estimator.predict(left, right).depth_original()
+        if depth is None:  # only without a calibration, which a SCARED keyframe always has
+            raise InferenceError("the estimator gave no depth")
+        return depth
+
+    def sgbm_depth(fill: bool) -> DepthPredictor:
+        def run(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+            rect = estimator.rectifier((left.shape[1], left.shape[0]))
+            disparity = sgbm_disparity(*rect.rectify(left, right), sgbm, fill=fill)
+            valid = valid_disparity(disparity, float(sgbm.num_disparities), rect.valid_left())
+            return rect.depth_to_original(depth_from_disparity(disparity, rect.focal_px, rect.baseline_mm, valid))
+
+        return run
+
+    return {"model": model, "sgbm_filled": sgbm_depth(True), "sgbm_raw": sgbm_depth(False)}
+
+
+def keyframe_predictors(
+    model: Path, providers: str = "auto", alpha: float = -1.0, sgbm: SGBMConfig = SGBMConfig(),
+) -> Callable[[Path], Mapping[str, DepthPredictor]]:
+    """calibration file -> :func:`depth_predictors` of an estimator with that calibration.
+
+    SCARED ships a calibration per keyframe, equal within a dataset; the estimator (and its session) is rebuilt
+    only when the file's content changes, and only the latest is kept, so memory stays at one model.
+    """
+    from .estimator import DepthEstimator  # imported here: the disparity-only path needs no session stack
+
+    last: tuple[bytes, Mapping[str, DepthPredictor]] | None = None
+
+    def predictors_for(calibration: Path) -> Mapping[str, DepthPredictor]:
+        nonlocal last
+        content = calibration.read_bytes()
+        if last is None or last[0] != content:
+            estimator = DepthEstimator(model=model, calibration=calibration, providers=providers, alpha=alpha)
+            last = (content, depth_predictors(estimator, sgbm))
+        return last[1]
+
+    return predictors_for
+
+
+def evaluate_keyframes(
+    samples: Iterable[KeyframeSample], predictors_for: Callable[[Path], Mapping[str, DepthPredictor]],
+) -> list[Row]:
+    """Run every predictor on every keyframe and score its depth: one row per (keyframe, method), in that order.
+
+    Columns: ``pair``, ``method``, ``seconds`` (rectify to original-grid depth), ``depth_mae_mm`` (NaN where the GT
+    covers under 10 % of the frame: skipped, as SCARED does), ``coverage`` (GT pixels with a predicted depth) and
+    ``gt_coverage`` (pixels with GT).
+    """
+    rows: list[Row] = []
+    for sample in samples:
+        for method, predict in predictors_for(sample.calibration).items():
+            start = time.perf_counter()
+            depth = np.asarray(predict(sample.left, sample.right))
+            seconds = time.perf_counter() - start
+            if depth.shape != sample.gt_depth.shape:
+                raise InferenceError(
+                    f"{method} returned a {depth.shape} map for keyframe {sample.name} of size {sample.gt_depth.shape}"
+                )
+            mae = depth_mae(depth, sample.gt_depth)
+            rows.append({"pair": sample.name, "method": method, "seconds": seconds,
+                         "depth_mae_mm": math.nan if mae is None else mae,
+                         "coverage": depth_coverage(depth, sample.gt_depth),
+                         "gt_coverage": float(np.isfinite(sample.gt_depth).mean())})
+    return rows
+
+
+def summarize_keyframes(rows: Sequence[Row]) -> dict[str, dict[str, float | int]]:
+    """:func:`summarize`, with ``depth_mae_mm`` the SCARED score (mean per keyframe, then the plain mean over
+    keyframes; NaN when none is scored) and ``scored`` the number of keyframes it averages."""
+    summary = summarize(rows)
+    for method, means in summary.items():
+        frames = [(r["pair"], float(r["depth_mae_mm"])) for r in rows if r["method"] == method]
+        means["depth_mae_mm"] = scared_mae(frames)
+        means["scored"] = sum(math.isfinite(mae) for _, mae in frames)
+    return summary
+
+
 def write_results(out: Path, rows: Sequence[Row], summary: Mapping[str, object]) -> None:
     """``out/per_pair.csv`` from the rows and ``out/summary.json`` from the summary document (NaN as null)."""
     try:
@@ -238,33 +429,50 @@ def write_results(out: Path, rows: Sequence[Row], summary: Mapping[str, object])
         raise RRESMError(f"cannot write results ({e.strerror or e})", out) from None
 
 
-@click.command()
+class _EvalCommand(OneLineErrors):
+    prog = "rresm-eval"
+
+
+@click.command(cls=_EvalCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("data", type=click.Path(path_type=Path))
 @click.option("--model", "model", required=True, type=click.Path(path_type=Path), help="RRESM ONNX model.")
 @click.option("--max-disparity", default=DEFAULT_MAX_DISPARITY, show_default=True,
-              type=click.FloatRange(min=0, min_open=True), help="GT pixels with disparity >= this are not scored.")
-@click.option("--limit", type=click.IntRange(min=1), default=None, help="Evaluate only the first N pairs.")
+              type=click.FloatRange(min=0, min_open=True),
+              help="GT pixels with disparity >= this are not scored (disparity sets).")
+@click.option("--limit", type=click.IntRange(min=1), default=None, help="Evaluate only the first N pairs (or keyframes).")
 @click.option("--out", "out", type=click.Path(path_type=Path, file_okay=False), default=Path("rresm-eval"),
               show_default=True, help="Folder for per_pair.csv and summary.json.")
-@click.option("--providers", default="auto", show_default=True,
-              help="onnxruntime execution providers: auto, cpu, cuda or tensorrt.")
-def main(data: Path, model: Path, max_disparity: float, limit: int | None, out: Path, providers: str) -> None:
-    """Evaluate the RRESM model and StereoSGBM (holes filled, and raw) on the rectified pairs with GT disparity in
-    DATA: left/ right/ disparity/ [occlusion/, 255 = occluded], or Middlebury scene folder(s) (im0.png im1.png
-    disp0GT.pfm [mask0nocc.png]). Writes OUT/per_pair.csv and OUT/summary.json; exit status 2 on bad input."""
-    try:
-        pairs = select_pairs(data, limit)  # bad data fails here, before the model is loaded
-        sgbm_config = SGBMConfig()
-        predictors = {"model": model_predictor(model, providers), **sgbm_predictors(sgbm_config)}
-        samples = (load_sample(p) for p in tqdm(pairs, desc="pairs", unit="pair", disable=None))
-        rows = evaluate_pairs(samples, predictors, max_disparity)
-        summary = summarize(rows)
-        write_results(out, rows, {
-            "data": str(data), "model": str(model), "max_disparity": max_disparity,
-            "sgbm": asdict(sgbm_config), "methods": summary,
-        })
-    except RRESMError as e:
-        click.echo(f"error: {e}", err=True)
-        raise SystemExit(2) from None
-    click.echo(format_table(summary))
+@click.option("--alpha", type=float, default=-1.0, show_default=True, callback=check_alpha,
+              help="stereoRectify alpha for SCARED keyframes (-1, or 0..1), as rresm-infer takes it.")
+@click.option("--provider", type=click.Choice(PROVIDERS), default="auto", show_default=True,
+              help="onnxruntime execution provider.")
+# The option's first spelling; kept so that old scripts run, hidden so that one name is documented.
+@click.option("--providers", "providers_alias", type=click.Choice(PROVIDERS), default=None, hidden=True)
+def main(data: Path, model: Path, max_disparity: float, limit: int | None, out: Path, alpha: float, provider: str,
+         providers_alias: str | None) -> None:
+    """Evaluate the RRESM model and StereoSGBM (holes filled, and raw) on DATA, in the same run.
+
+    DATA: rectified pairs with GT disparity (left/ right/ disparity/ [occlusion/, 255 = occluded], or Middlebury
+    scene folder(s): im0.png im1.png disp0GT.pfm [mask0nocc.png]), scored in px; or SCARED keyframes (a keyframe
+    folder, or one holding dataset_N/keyframe_M/: Left_Image.png Right_Image.png endoscope_calibration.yaml
+    left_depth_map.tiff or .png), rectified, matched and scored as depth in mm on the original left grid. Writes
+    OUT/per_pair.csv and OUT/summary.json; exit status 2 on bad input."""
+    provider = providers_alias or provider
+    sgbm_config = SGBMConfig()
+    keyframes = find_keyframes(data)[:limit]  # bad data fails here or in select_pairs, before the model loads
+    if keyframes:
+        samples = (load_keyframe(k) for k in tqdm(keyframes, desc="keyframes", unit="keyframe", disable=None))
+        rows = evaluate_keyframes(samples, keyframe_predictors(model, provider, alpha, sgbm_config))
+        summary, columns = summarize_keyframes(rows), DEPTH_COLUMNS
+        settings: dict[str, object] = {"kind": "scared", "alpha": alpha}
+    else:
+        pairs = select_pairs(data, limit)
+        predictors = {"model": model_predictor(model, provider), **sgbm_predictors(sgbm_config)}
+        samples_d = (load_sample(p) for p in tqdm(pairs, desc="pairs", unit="pair", disable=None))
+        rows = evaluate_pairs(samples_d, predictors, max_disparity)
+        summary, columns = summarize(rows), DISPARITY_COLUMNS
+        settings = {"kind": "disparity", "max_disparity": max_disparity}
+    write_results(out, rows, {"data": str(data), "model": str(model), **settings, "sgbm": asdict(sgbm_config),
+                              "methods": summary})
+    click.echo(format_table(summary, columns))
     click.echo(f"results in {out}")

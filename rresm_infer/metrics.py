@@ -147,6 +147,16 @@ def depth_mae(
     return float(np.mean(np.abs(z_pred - gt[sel])))
 
 
+def depth_coverage(pred_depth: np.ndarray, gt_depth: np.ndarray) -> float:
+    """Fraction of the GT depth pixels (finite, > 0) that have a valid predicted depth; NaN when there is no GT."""
+    pred = np.asarray(pred_depth, dtype=np.float64)
+    gt = np.asarray(gt_depth, dtype=np.float64)
+    _check_same_shape(pred, gt)
+    sel = valid_prediction_mask(gt)
+    n = int(np.count_nonzero(sel))
+    return float(np.count_nonzero(valid_prediction_mask(pred)[sel])) / n if n else math.nan
+
+
 def _usable(value: float | None) -> bool:
     return value is not None and math.isfinite(value)
 

@@ -164,3 +164,94 @@ def test_real_subprocess_and_no_torch(tmp_path, constant_model, calib_file):
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split() == ["False", "10.0"]
+
+
+# --- folders pair by name
+
+
+def _names(paths):
+    return [p.name for p in paths]
+
+
+@pytest.mark.parametrize("lefts, rights, expected", [
+    (["b.png", "a.png"], ["a.png", "b.png"], [("a.png", "a.png"), ("b.png", "b.png")]),
+    (["Left_Image.png"], ["Right_Image.png"], [("Left_Image.png", "Right_Image.png")]),
+    (["001_L.png", "002_L.png"], ["001_R.png", "002_R.png"], [("001_L.png", "001_R.png"), ("002_L.png", "002_R.png")]),
+    (["scene_0.png"], ["scene_1.png"], [("scene_0.png", "scene_1.png")]),
+    (["piano_im0.png"], ["piano_im1.png"], [("piano_im0.png", "piano_im1.png")]),
+    # sorted order differs between the folders: pairing by position would match b with a
+    (["b_left.png", "left_a.png"], ["a_right.png", "b_right.png"],
+     [("b_left.png", "b_right.png"), ("left_a.png", "a_right.png")]),
+    # both folders hold x_0 and x_1: equal names win over the 0/1 token
+    (["x_0.png", "x_1.png"], ["x_0.png", "x_1.png"], [("x_0.png", "x_0.png"), ("x_1.png", "x_1.png")]),
+])
+def test_pair_by_name(tmp_path, lefts, rights, expected):
+    from rresm_infer.cli import pair_by_name
+
+    pairs = pair_by_name(sorted(tmp_path / "L" / n for n in lefts), sorted(tmp_path / "R" / n for n in rights))
+    assert [(l.name, r.name) for l, r in pairs] == expected
+
+
+@pytest.mark.parametrize("lefts, rights, unmatched", [
+    (["a.png", "b.png"], ["a.png", "c.png"], "L/b.png"),
+    (["a.png", "b.png"], ["a.png"], "L/b.png"),
+    (["a.png"], ["a.png", "z.png"], "R/z.png"),
+    (["a_left.png", "b_left.png"], ["a_right.png", "b_right.png", "c_right.png"], "R/c_right.png"),
+])
+def test_unmatched_file_is_one_line_naming_it(tmp_path, constant_model, lefts, rights, unmatched):
+    for folder, names in (("L", lefts), ("R", rights)):
+        (tmp_path / folder).mkdir()
+        for n in names:
+            cv2.imwrite(str(tmp_path / folder / n), np.zeros((48, 64, 3), np.uint8))
+    out = tmp_path / "out"
+    res = run_cli([tmp_path / "L", tmp_path / "R", "--model", constant_model, "-o", out])
+    assert res.exit_code == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"rresm-infer: error: {tmp_path / unmatched}: "), res.stderr
+    assert "matching name" in lines[0] and not out.exists()
+
+
+def test_two_files_pairing_alike_is_an_error(tmp_path):
+    from rresm_infer.cli import pair_by_name
+    from rresm_infer.errors import ImageError
+
+    with pytest.raises(ImageError, match="a_left.png: would pair under the same name 'a' as a.png"):
+        pair_by_name([tmp_path / "a.png", tmp_path / "a_left.png"], [tmp_path / "a_right.png"])
+
+
+# --- option values
+
+
+@pytest.mark.parametrize("alpha", ["2", "-0.5", "1.01", "nan", "inf"])
+def test_alpha_outside_its_range_is_one_line_exit_2(tmp_path, constant_model, calib_file, alpha):
+    left, right = write_pair(tmp_path / "in", "a", 0)
+    res = run_cli([left, right, "--calib", calib_file, "--model", constant_model, "-o", tmp_path / "out",
+                   "--alpha", alpha])
+    assert res.exit_code == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("rresm-infer: error: ") and "--alpha" in lines[0], res.stderr
+
+
+@pytest.mark.parametrize("alpha", ["-1", "0", "0.5", "1"])
+def test_alpha_in_range_is_accepted(tmp_path, constant_model, calib_file, alpha):
+    left, right = write_pair(tmp_path / "in", "a", 0)
+    res = run_cli([left, right, "--calib", calib_file, "--model", constant_model, "-o", tmp_path / "out",
+                   "--alpha", alpha, "--json"])
+    assert res.exit_code == 0, res.output
+
+
+# --- rresm-bench counts FLOPs at the size the runtime feeds the graph
+
+
+@pytest.mark.parametrize("pad_multiple, expected", [("8", (40, 56)), ("16", (48, 64))])
+def test_benchmark_flops_use_the_models_pad_multiple(model_factory, monkeypatch, pad_multiple, expected):
+    import rresm_infer.flops
+    from rresm_infer.benchmark import RowSpec, run_benchmark
+
+    sizes = []
+    monkeypatch.setattr(rresm_infer.flops, "count_flops",
+                        lambda model, h, w: sizes.append((h, w)) or {"total": 1000})
+    monkeypatch.setattr("rresm_infer.benchmark.matmul_gflops", lambda: 1.0)
+    model = model_factory(c=10.0, metadata={"pad_multiple": pad_multiple})
+    run_benchmark([RowSpec("ort-fp32", "onnx", str(model))], ((40, 52),), repeats=1, warmup=0, memory=False)
+    assert sizes == [expected]  # a hard-coded 32 gives (64, 64) for both

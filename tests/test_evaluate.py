@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import struct
 from pathlib import Path
 
 import cv2
@@ -14,15 +15,21 @@ from click.testing import CliRunner
 from rresm_infer.errors import ImageError, InferenceError
 from rresm_infer.evaluate import (
     StereoSample,
+    evaluate_keyframes,
     evaluate_pairs,
+    find_keyframes,
     find_pairs,
     format_table,
+    keyframe_predictors,
+    load_keyframe,
     load_sample,
     main,
+    read_gt_depth,
     rows_to_csv,
     select_pairs,
     sgbm_predictors,
     summarize,
+    summarize_keyframes,
     write_results,
 )
 from rresm_infer.formats import write_pfm, write_uint16_png
@@ -172,6 +179,7 @@ def test_cli_bad_data_is_one_line_and_exit_2(tmp_path):
     result = CliRunner().invoke(main, [str(tmp_path / "empty"), "--model", str(tmp_path / "none.onnx")])
     assert result.exit_code == 2
     assert len(result.output.strip().splitlines()) == 1 and "not an evaluation set" in result.output
+    assert result.stderr.startswith(f"rresm-eval: error: {tmp_path / 'empty'}: ")
 
 
 def test_cli_end_to_end_on_a_plain_layout(tmp_path, constant_model):
@@ -179,7 +187,7 @@ def test_cli_end_to_end_on_a_plain_layout(tmp_path, constant_model):
     data = write_plain_layout(tmp_path / "data", 3)
     out = tmp_path / "out"
     result = CliRunner().invoke(
-        main, [str(data), "--model", str(constant_model), "--limit", "2", "--out", str(out), "--providers", "cpu"]
+        main, [str(data), "--model", str(constant_model), "--limit", "2", "--out", str(out), "--provider", "cpu"]
     )
     assert result.exit_code == 0, result.output
     with open(out / "per_pair.csv") as f:
@@ -200,6 +208,7 @@ def test_cli_missing_model_is_one_line_and_exit_2(tmp_path):
     result = CliRunner().invoke(main, [str(data), "--model", str(tmp_path / "missing.onnx")])
     assert result.exit_code == 2
     assert len(result.output.strip().splitlines()) == 1 and "missing.onnx" in result.output
+    assert result.stderr.startswith(f"rresm-eval: error: {tmp_path / 'missing.onnx'}: ")
 
 
 MOTORCYCLE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "middlebury2014_motorcycle_Q"
@@ -215,3 +224,193 @@ def test_cli_on_the_middlebury_scene(tmp_path, constant_model):
     assert methods["sgbm_raw"]["noc_epe_valid"] == pytest.approx(0.65, abs=0.08)
     assert methods["sgbm_filled"]["noc_epe"] < 1.0 and methods["sgbm_filled"]["coverage"] == 1.0
     assert methods["model"]["pairs"] == 1 and methods["model"]["epe"] > 10  # a constant 10 px is far off (9..63)
+
+
+# --- SCARED keyframes: raw pair + calibration + GT 3-D image, scored as depth (mm) on the original left grid
+
+F_PX = 60.0  # focal length of the toy keyframes (px); no distortion, R = I: rectification is the identity
+
+
+def write_xyz_tiff(path: Path, xyz: np.ndarray) -> None:
+    """An uncompressed little-endian float32 TIFF with 3 samples per pixel in array order (X, Y, Z): the layout of
+    SCARED's left_depth_map.tiff. Written by hand so that the reader's channel order is checked against the file,
+    not against OpenCV's own writer."""
+    data = np.ascontiguousarray(xyz, dtype="<f4")
+    h, w, _ = data.shape
+    payload = data.tobytes()
+    bits_at, format_at = 8 + len(payload), 8 + len(payload) + 6
+    ifd_at = format_at + 6
+    # (tag, type 3 = SHORT / 4 = LONG, count, value or offset)
+    tags = [(256, 4, 1, w), (257, 4, 1, h), (258, 3, 3, bits_at), (259, 3, 1, 1), (262, 3, 1, 2), (273, 4, 1, 8),
+            (277, 3, 1, 3), (278, 4, 1, h), (279, 4, 1, len(payload)), (284, 3, 1, 1), (339, 3, 3, format_at)]
+    ifd = struct.pack("<H", len(tags))
+    for tag, kind, count, value in tags:
+        inline_short = kind == 3 and count == 1
+        ifd += struct.pack("<HHIHH" if inline_short else "<HHII", tag, kind, count, *((value, 0) if inline_short
+                                                                                     else (value,)))
+    ifd += struct.pack("<I", 0)
+    path.write_bytes(b"II*\0" + struct.pack("<I", ifd_at) + payload + struct.pack("<3H", 32, 32, 32)
+                     + struct.pack("<3H", 3, 3, 3) + ifd)
+
+
+def write_scared_calibration(path: Path, baseline_mm: float, width: int = 160, height: int = 48) -> None:
+    """SCARED's endoscope_calibration.yaml keys (M1 D1 M2 D2 R T) for two equal, undistorted, parallel cameras."""
+    K = np.array([[F_PX, 0, (width - 1) / 2], [0, F_PX, (height - 1) / 2], [0, 0, 1]])
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    for key, value in (("M1", K), ("D1", np.zeros((1, 5))), ("M2", K), ("D2", np.zeros((1, 5))), ("R", np.eye(3)),
+                       ("T", np.array([[-baseline_mm], [0.0], [0.0]]))):
+        fs.write(key, value)
+    fs.release()
+
+
+def write_scared_keyframe(folder: Path, seed: int, z_mm: float, baseline_mm: float, known: np.ndarray,
+                          gt_format: str = "tiff") -> Path:
+    """A keyframe whose scene has disparity SHIFT everywhere and GT Z = ``z_mm`` where ``known`` (else NaN / 0).
+
+    X and Y are set far from Z so that reading the wrong channel of the 3-D image cannot go unnoticed.
+    """
+    folder.mkdir(parents=True)
+    left, right, _ = shifted_pair(seed)
+    cv2.imwrite(str(folder / "Left_Image.png"), left)
+    cv2.imwrite(str(folder / "Right_Image.png"), right)
+    write_scared_calibration(folder / "endoscope_calibration.yaml", baseline_mm)
+    z = np.where(known, z_mm, np.nan).astype(np.float32)
+    if gt_format == "png":
+        write_uint16_png(folder / "left_depth_map.png", z)
+    else:
+        xyz = np.stack([np.where(known, 1000.0, np.nan), np.where(known, -500.0, np.nan), z], axis=-1)
+        write_xyz_tiff(folder / "left_depth_map.tiff", xyz)
+    return folder
+
+
+@pytest.fixture
+def scared_root(tmp_path) -> Path:
+    """Three keyframes; with the toy model's constant 10 px disparity, f = 60 px and no rectification:
+
+    - dataset_1/keyframe_1: B = 4 mm -> Z_pred = 60 * 4 / 10 = 24 mm; GT 30 mm on rows 12..47 (75 % coverage). The
+      10 leftmost columns have no match (x - d < 0), so no prediction: each costs the full 30 mm. MAE = (10 * 30 +
+      150 * |24 - 30|) / 160 = 7.5 mm.
+    - dataset_1/keyframe_2 (GT as the toolkit's uint16 PNG): B = 5 mm -> Z_pred = 30 mm against GT 20 mm everywhere:
+      MAE = (10 * 20 + 150 * 10) / 160 = 10.625 mm. A run that kept keyframe 1's calibration would give 5.0 mm.
+    - dataset_2/keyframe_1: GT on 100 of 7680 pixels (1.3 % < 10 %): skipped.
+
+    SCARED MAE = (7.5 + 10.625) / 2 = 9.0625 mm.
+    """
+    root = tmp_path / "scared"
+    rows = np.zeros((48, 160), bool)
+    rows[12:] = True
+    sparse = np.zeros((48, 160), bool)
+    sparse[20, 30:130] = True
+    write_scared_keyframe(root / "dataset_1" / "keyframe_1", 0, 30.0, 4.0, rows)
+    write_scared_keyframe(root / "dataset_1" / "keyframe_2", 1, 20.0, 5.0, np.ones((48, 160), bool), "png")
+    write_scared_keyframe(root / "dataset_2" / "keyframe_1", 2, 30.0, 4.0, sparse)
+    return root
+
+
+def test_find_keyframes_in_both_layouts(scared_root, tmp_path):
+    names = [k.name for k in find_keyframes(scared_root)]
+    assert names == ["dataset_1/keyframe_1", "dataset_1/keyframe_2", "dataset_2/keyframe_1"]
+    (one,) = find_keyframes(scared_root / "dataset_1" / "keyframe_2")
+    assert one.name == "keyframe_2" and one.gt.name == "left_depth_map.png"
+    assert find_keyframes(write_plain_layout(tmp_path / "plain", 1)) == []
+    (scared_root / "dataset_2" / "keyframe_1" / "endoscope_calibration.yaml").unlink()
+    with pytest.raises(ImageError, match="without endoscope_calibration.yaml"):
+        find_keyframes(scared_root)
+
+
+def test_gt_depth_is_the_z_of_the_3d_image(scared_root):
+    z = read_gt_depth(scared_root / "dataset_1" / "keyframe_1" / "left_depth_map.tiff")
+    assert z.shape == (48, 160) and np.isnan(z[:12]).all() and (z[12:] == 30.0).all()
+    png = read_gt_depth(scared_root / "dataset_1" / "keyframe_2" / "left_depth_map.png")
+    assert (png == 20.0).all()
+
+
+def test_scared_mae_of_the_toy_model_is_the_hand_computed_one(scared_root, constant_model):
+    samples = [load_keyframe(k) for k in find_keyframes(scared_root)]
+    rows = evaluate_keyframes(samples, keyframe_predictors(constant_model, "cpu"))
+    model = {r["pair"]: r for r in rows if r["method"] == "model"}
+    assert model["dataset_1/keyframe_1"]["depth_mae_mm"] == pytest.approx(7.5, abs=1e-4)
+    assert model["dataset_1/keyframe_1"]["coverage"] == pytest.approx(150 / 160)
+    assert model["dataset_1/keyframe_1"]["gt_coverage"] == pytest.approx(0.75)
+    assert model["dataset_1/keyframe_2"]["depth_mae_mm"] == pytest.approx(10.625, abs=1e-4)
+    assert math.isnan(model["dataset_2/keyframe_1"]["depth_mae_mm"])
+    summary = summarize_keyframes(rows)
+    assert summary["model"]["depth_mae_mm"] == pytest.approx(9.0625, abs=1e-4)
+    assert summary["model"]["scored"] == 2 and summary["model"]["pairs"] == 3
+    # SGBM finds the same 10 px through the same rectify/depth path, so it lands on (nearly) the same numbers.
+    assert summary["sgbm_filled"]["depth_mae_mm"] == pytest.approx(9.0625, abs=0.5)
+
+
+def test_missing_depth_counts_as_error_not_as_skipped(scared_root):
+    (sample,) = [load_keyframe(k) for k in find_keyframes(scared_root / "dataset_1" / "keyframe_2")]
+    rows = evaluate_keyframes([sample], lambda calibration: {"none": lambda l, r: np.full((48, 160), np.nan)})
+    assert rows[0]["depth_mae_mm"] == pytest.approx(20.0) and rows[0]["coverage"] == 0.0
+
+
+def test_cli_on_scared_keyframes(scared_root, constant_model, tmp_path):
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, [str(scared_root), "--model", str(constant_model), "--out", str(out),
+                                       "--provider", "cpu"])
+    assert result.exit_code == 0, result.output
+    with open(out / "per_pair.csv") as f:
+        table = list(csv.DictReader(f))
+    assert [(r["pair"], r["method"]) for r in table][:3] == [
+        ("dataset_1/keyframe_1", m) for m in ("model", "sgbm_filled", "sgbm_raw")]
+    assert len(table) == 9 and table[-3]["depth_mae_mm"] == ""  # skipped keyframe: empty cell
+    assert float(table[0]["depth_mae_mm"]) == pytest.approx(7.5, abs=1e-3)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["kind"] == "scared" and summary["alpha"] == -1.0
+    assert summary["methods"]["model"]["depth_mae_mm"] == pytest.approx(9.0625, abs=1e-4)
+    assert "MAE mm" in result.output and "sgbm_filled" in result.output
+
+
+def test_cli_providers_alias_is_hidden(tmp_path, constant_model):
+    data = write_plain_layout(tmp_path / "data", 1)
+    result = CliRunner().invoke(main, [str(data), "--model", str(constant_model), "--out", str(tmp_path / "o"),
+                                       "--providers", "cpu"])
+    assert result.exit_code == 0, result.output
+    help_text = CliRunner().invoke(main, ["--help"]).output
+    assert "--provider " in help_text and "--providers" not in help_text
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--alpha", "2"], "--alpha"),
+    (["--provider", "gpu"], "--provider"),
+])
+def test_cli_bad_option_is_one_line_naming_the_command(scared_root, constant_model, args, needle):
+    result = CliRunner().invoke(main, [str(scared_root), "--model", str(constant_model), *args])
+    assert result.exit_code == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("rresm-eval: error: ") and needle in lines[0], result.stderr
+
+
+SCARED_D5K1 = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "scared_d5k1_toolkit_depth"
+
+
+@pytest.mark.skipif(not SCARED_D5K1.is_dir(), reason=f"shared test data not found at {SCARED_D5K1}")
+def test_cli_on_the_real_scared_keyframe(tmp_path, constant_model, caplog):
+    """SCARED dataset 5 keyframe 1 (the toolkit's copy: depth PNG, and a rebuilt calibration that misfits the
+    images by ~16 px vertically) laid out as a keyframe folder. The constant 10 px model answers Z ~ f B / 10 for
+    every pixel, so its MAE follows from the GT file alone. SGBM cannot match rows that do not line up: it runs and
+    is scored, and the misfit is reported (measured: sgbm_filled 571 mm, sgbm_raw 101 mm at 22 % coverage)."""
+    kf = tmp_path / "data" / "dataset_5" / "keyframe_1"
+    kf.mkdir(parents=True)
+    for name, source in (("Left_Image.png", "left_51.png"), ("Right_Image.png", "right_51.png"),
+                         ("endoscope_calibration.yaml", "endoscope_calibration_RECONSTRUCTED.yaml"),
+                         ("left_depth_map.png", "left_depthmap_51.png")):
+        (kf / name).symlink_to(SCARED_D5K1 / source)
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, [str(tmp_path / "data"), "--model", str(constant_model), "--out", str(out),
+                                       "--provider", "cpu"])
+    assert result.exit_code == 0, result.output
+    methods = json.loads((out / "summary.json").read_text())["methods"]
+    assert methods["model"]["gt_coverage"] == pytest.approx(0.554, abs=0.005)  # its README: 55.4 % have GT
+    gt = read_gt_depth(kf / "left_depth_map.png")
+    from rresm_infer.calibration import StereoCalibration
+    from rresm_infer.rectification import StereoRectifier
+
+    rect = StereoRectifier(StereoCalibration.from_file(kf / "endoscope_calibration.yaml"), (1280, 1024))
+    expected = float(np.nanmean(np.abs(rect.focal_px * rect.baseline_mm / 10 - gt)))  # ~ 468 - 65 mm
+    assert methods["model"]["depth_mae_mm"] == pytest.approx(expected, rel=0.05)
+    assert all(math.isfinite(methods[m]["depth_mae_mm"]) for m in ("sgbm_filled", "sgbm_raw"))
+    assert "the calibration does not fit these images" in caplog.text

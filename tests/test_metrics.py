@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from rresm_infer.metrics import (
+    depth_coverage,
     depth_mae,
     disparity_metrics,
     disparity_report,
@@ -118,3 +119,12 @@ def test_scared_mae_means_frames_per_keyframe_then_keyframes():
     assert keyframe_means(frames) == {"A": 2.0, "B": 10.0}
     assert scared_mae(frames) == pytest.approx(6.0)
     assert math.isnan(scared_mae([("A", None)]))
+
+
+def test_depth_coverage_counts_gt_pixels_with_a_depth():
+    # GT on the 4 pixels of row 0 (NaN and 0 unknown); predictions there: 30, NaN, -1, inf -> 1 depth of 4.
+    # Row 1's predictions lie where there is no GT and do not count.
+    gt = np.array([[40.0, 40.0, 40.0, 40.0], [NAN, 0.0, NAN, NAN]])
+    pred = np.array([[30.0, NAN, -1.0, np.inf], [5.0, 5.0, 5.0, 5.0]])
+    assert depth_coverage(pred, gt) == pytest.approx(0.25)
+    assert math.isnan(depth_coverage(pred, np.full((2, 4), NAN)))
