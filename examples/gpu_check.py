@@ -15,6 +15,8 @@ What it does, and why:
     later sessions start in seconds. Shapes are pinned by trt_profile_min/opt/max_shapes to the one size.
   * Parity: max and mean |disparity| difference against the CPU provider on the same pair (fp32 CUDA should agree to
     ~1e-3 px, fp16 TensorRT to ~0.1 px; larger is a failure to report, not to hide).
+  * The SDK's own path last: DepthEstimator(providers="cuda" / "tensorrt") on a uint8 pair, per-pair wall time with
+    its stage split (rectify, pre-process, inference incl. host<->device copies, depth): what a caller gets.
 """
 from __future__ import annotations
 
@@ -73,6 +75,35 @@ def _summary(name: str, times: list[float], out: np.ndarray, ref: np.ndarray) ->
     return row
 
 
+def _sdk_rows(model: Path, h: int, w: int, repeats: int, warmup: int, providers: list[str], trt_cache: Path,
+              available: list[str]) -> list[dict]:
+    """The SDK pipeline end to end on an already-rectified uint8 pair (no calibration: rectification is skipped)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from rresm_infer import DepthEstimator
+
+    pair = _pair(h, w)
+    left, right = ((pair[k][0].transpose(1, 2, 0) * 255).astype(np.uint8) for k in ("left", "right"))
+    ref = DepthEstimator(model, providers="cpu", alignment_check=False).predict(left, right).disparity
+    rows = []
+    for name in providers:
+        if name == "tensorrt" and "TensorrtExecutionProvider" not in available:
+            continue
+        est = DepthEstimator(model, providers=name, alignment_check=False, trt_engine_cache_path=trt_cache,
+                             warmup_size=(h, w))
+        for _ in range(warmup):
+            est.predict(left, right)
+        times, stages = [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            result = est.predict(left, right)
+            times.append((time.perf_counter() - t0) * 1e3)
+            stages.append(dict(result.timings))
+        rows.append(_summary(f"sdk-{name}", times, result.disparity, ref))
+        print("    stages (median ms): " + ", ".join(
+            f"{k} {np.median([s[k] for s in stages]):.2f}" for k in stages[0]))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("model", type=Path)
@@ -117,7 +148,9 @@ def main(argv: list[str] | None = None) -> int:
     elif not args.no_trt:
         print("gpu_check: TensorrtExecutionProvider not available, TensorRT row skipped", file=sys.stderr)
 
-    worst = max(r["max_abs_diff_px"] for r in rows if r["path"].startswith("cuda"))
+    rows += _sdk_rows(args.model, h, w, args.repeats, args.warmup, ["cuda"] + ([] if args.no_trt else ["tensorrt"]),
+                      args.trt_cache, available)
+    worst = max(r["max_abs_diff_px"] for r in rows if r["path"].startswith(("cuda", "sdk-cuda")))
     if worst > 1e-2:
         print(f"gpu_check: CUDA fp32 disagrees with the CPU by {worst:.3g} px (> 0.01): FAIL", file=sys.stderr)
         return 1
