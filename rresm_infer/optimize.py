@@ -2,12 +2,23 @@
 
     python -m rresm_infer.optimize IN.onnx OUT.onnx [--verify HxW]
 
-Why: onnxruntime's 3-D ``ConvTranspose`` goes through a generic col2im and runs at ~10 GFLOP/s on an AVX-512
-Xeon, about a tenth of its 3-D ``Conv``; the hourglass's last up-sampling (conv6) alone took ~30 % of a
-``rresm_small`` pair at 512x640. A stride-2 transposed convolution is exactly 2^n ordinary convolutions with
-sub-kernels (one per output parity, "sub-pixel" decomposition) whose outputs interleave; the rewrite emits those
-convolutions, a Concat, a block Transpose and a DepthToSpace. Same multiply-adds, same weights, only the summation
-order differs (differences are float rounding, ~1e-6 relative).
+What it rewrites, in order (each keeps the multiply-adds' operands, only the summation order differs: float
+rounding, ~1e-6 relative; ``--verify`` prints the disparity difference):
+
+1. BatchNormalization folded into the ConvTranspose before it (onnxruntime folds it into a Conv, not into a
+   ConvTranspose, and after step 2 it would be one more pass over the up-sampled volume).
+2. 3-D ``ConvTranspose`` as sub-pixel Convs. onnxruntime's 3-D ConvTranspose goes through a generic col2im and runs at
+   ~10 GFLOP/s on an AVX-512 Xeon, about a tenth of its 3-D ``Conv``; the hourglass's last up-sampling (conv6) alone
+   took ~30 % of a ``rresm_small`` pair at 512x640. A stride-2 transposed convolution is exactly 2^n ordinary
+   convolutions with sub-kernels (one per output parity) whose outputs interleave (a Concat, a block Transpose and
+   a DepthToSpace). ``fused=True`` instead zero-pads the 2^n sub-kernels to one common window and writes a single
+   Conv: 2.4x the multiply-adds, slower in float, faster in int8 (see ``optimize_model``).
+3. 3-D Convs with fewer than 8 outputs (the regression head's 16 -> 1) as one (1, 1, kw) Conv writing a block per
+   (kd, kh) tap, Slices and a Sum: onnxruntime's 3-D Conv is im2col + GEMM, and with one output the 27x im2col was
+   nearly all of its time (~7 GFLOP/s); the rewrite needs a 3x im2col (~1.7x faster on that node).
+
+``rewrite_conv3d_depth_concat`` (stack a 3-D Conv's depth taps on channels) is for the int8 graph only and is applied
+by ``rresm_infer.quantize``; in float it is slower.
 
 Only numpy and onnx are needed (no torch); the runtime never rewrites a graph on its own: a user runs this once and
 passes the written file, so the graph that runs is always the file named.
@@ -61,27 +72,46 @@ def _decomposable(node: onnx.NodeProto, weight: np.ndarray) -> bool:
     return True
 
 
-def _subpixel_nodes(node: onnx.NodeProto, weight: np.ndarray, bias: str | None, prefix: str) -> tuple[list, list]:
-    """Nodes and initialisers that compute ``node`` (a decomposable ConvTranspose) from ordinary Convs."""
+def _subpixel_nodes(node: onnx.NodeProto, weight: np.ndarray, bias: str | None, prefix: str,
+                    fused: bool = False) -> tuple[list, list]:
+    """Nodes and initialisers that compute ``node`` (a decomposable ConvTranspose) from ordinary Convs.
+
+    ``fused``: one Conv whose kernel spans every parity's taps (zeros where a parity has none) and writes all the
+    parities' channel blocks, instead of one Conv per parity and a Concat.
+    """
     a = _attrs(node)
     nd = weight.ndim - 2
     strides, pads = a["strides"], a.get("pads", [0] * 2 * nd)
     cout = weight.shape[1]
     x, y = node.input[0], node.output[0]
     nodes, inits, parts = [], [], []
-    for residues in itertools.product(*(range(s) for s in strides)):
-        axes = [_axis_taps(k, s, p, r) for k, s, p, r in zip(weight.shape[2:], strides, pads[:nd], residues)]
-        size = [max(off for _, off in taps) - lo + 1 for taps, lo in axes]
+    residue_list = list(itertools.product(*(range(s) for s in strides)))
+    taps_of = {r: [_axis_taps(k, s, p, ri) for k, s, p, ri in zip(weight.shape[2:], strides, pads[:nd], r)]
+               for r in residue_list}
+    if fused:  # a common window per axis: the union of every parity's input offsets
+        los = [min(taps_of[r][i][1] for r in residue_list) for i in range(nd)]
+        his = [max(off for r in residue_list for _, off in taps_of[r][i][0]) for i in range(nd)]
+    blocks = []
+    for residues in residue_list:
+        axes = taps_of[residues]
+        if fused:
+            axes = [(taps, lo) for (taps, _), lo in zip(axes, los)]
+            size = [hi - lo + 1 for lo, hi in zip(los, his)]
+        else:
+            size = [max(off for _, off in taps) - lo + 1 for taps, lo in axes]
         sub = np.zeros((cout, weight.shape[0], *size), dtype=weight.dtype)  # Conv layout [Cout, Cin, t...]
         for combo in itertools.product(*(taps for taps, _ in axes)):
             src = (slice(None), slice(None), *(k for k, _ in combo))
             dst = (slice(None), slice(None), *(off - lo for (_, off), (_, lo) in zip(combo, axes)))
             sub[dst] = weight[src].T  # ConvTranspose stores [Cin, Cout], Conv wants [Cout, Cin]
+        begin = [-lo for _, lo in axes]
+        end = [t - 1 - b for t, b in zip(size, begin)]  # keeps each parity's output at the input length
+        if fused:
+            blocks.append(sub)
+            continue
         name = f"{prefix}_w{''.join(map(str, residues))}"
         inits.append(numpy_helper.from_array(sub, name))
         out = f"{prefix}_y{''.join(map(str, residues))}"
-        begin = [-lo for _, lo in axes]
-        end = [t - 1 - b for t, b in zip(size, begin)]  # keeps each parity's output at the input length
         inputs = [x, name] + ([bias] if bias else [])
         nodes.append(helper.make_node("Conv", inputs, [out], name=out, kernel_shape=size, pads=begin + end))
         parts.append(out)
@@ -100,8 +130,17 @@ def _subpixel_nodes(node: onnx.NodeProto, weight: np.ndarray, bias: str | None, 
     for n, v in (("zero", 0), ("one", 1), ("two", 2), ("hw", 2 + lead), ("end", 2 + nd)):
         const(n, [v])
     perm = [0, lead + 2] + [v for i in range(lead) for v in (lead + 3 + i, 1 + i)] + [lead + 1, nd + 2 + lead - 1, nd + 2 + lead]
+    if fused:
+        inits.append(numpy_helper.from_array(np.concatenate(blocks, axis=0), p("w")))
+        inputs = [x, p("w")]
+        if bias:  # the ConvTranspose bias, once per parity block
+            nodes.append(helper.make_node("Tile", [bias, p("parities")], [p("bias")], name=p("bias")))
+            const("parities", [len(residue_list)])
+            inputs.append(p("bias"))
+        nodes.append(helper.make_node("Conv", inputs, [p("cat")], name=p("cat"), kernel_shape=size, pads=begin + end))
+    else:
+        nodes.append(helper.make_node("Concat", parts, [p("cat")], axis=1))
     nodes += [
-        helper.make_node("Concat", parts, [p("cat")], axis=1),
         helper.make_node("Shape", [x], [p("shape")]),
         helper.make_node("Slice", [p("shape"), p("zero"), p("one")], [p("n")]),
         helper.make_node("Slice", [p("shape"), p("two"), p("end")], [p("sp")]),
@@ -121,10 +160,66 @@ def _subpixel_nodes(node: onnx.NodeProto, weight: np.ndarray, bias: str | None, 
     return nodes, inits
 
 
-def rewrite_conv_transpose(model: onnx.ModelProto, min_rank: int = 3) -> tuple[onnx.ModelProto, int]:
+SUBPIXEL_MARK = "_subpixel"  # in the names of every node a sub-pixel rewrite writes
+
+
+def fold_batchnorm_into_conv_transpose(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
+    """Fold an inference BatchNormalization that is a ConvTranspose's only consumer into its weight and bias.
+
+    onnxruntime folds BatchNormalization into a preceding Conv by itself but not into a ConvTranspose; once the
+    ConvTranspose is rewritten as sub-pixel Convs the BatchNormalization sits behind the interleave, where it is one
+    more pass over the up-sampled volume (and, in an int8 graph, a float op between two quantised ones).
+    """
+    graph = model.graph
+    inits = {t.name: t for t in graph.initializer}
+    consumers: dict[str, list] = {}
+    for n in graph.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    outputs = {o.name for o in graph.output}
+    drop, added, count = set(), [], 0
+    for node in graph.node:
+        if node.op_type != "ConvTranspose" or len(node.input) < 2 or node.input[1] not in inits:
+            continue
+        users = consumers.get(node.output[0], [])
+        if len(users) != 1 or users[0].op_type != "BatchNormalization" or node.output[0] in outputs:
+            continue
+        bn = users[0]
+        a = _attrs(bn)
+        if a.get("training_mode", 0) or len(bn.output) > 1 or not all(i in inits for i in bn.input[1:5]):
+            continue
+        if _attrs(node).get("group", 1) != 1 or (len(node.input) > 2 and node.input[2] and node.input[2] not in inits):
+            continue
+        gamma, beta, mean, var = (numpy_helper.to_array(inits[i]).astype(np.float64) for i in bn.input[1:5])
+        scale = gamma / np.sqrt(var + a.get("epsilon", 1e-5))
+        w = numpy_helper.to_array(inits[node.input[1]])
+        b = numpy_helper.to_array(inits[node.input[2]]) if len(node.input) > 2 and node.input[2] else np.zeros(w.shape[1])
+        shape = (1, -1) + (1,) * (w.ndim - 2)
+        prefix = node.name or node.output[0]
+        added += [numpy_helper.from_array((w * scale.reshape(shape)).astype(w.dtype), f"{prefix}_bn_w"),
+                  numpy_helper.from_array(((b - mean) * scale + beta).astype(w.dtype), f"{prefix}_bn_b")]
+        del node.input[1:]
+        node.input.extend([f"{prefix}_bn_w", f"{prefix}_bn_b"])
+        node.output[0] = bn.output[0]
+        drop.add(id(bn))
+        count += 1
+    kept = [n for n in graph.node if id(n) not in drop]
+    used = {i for n in kept for i in n.input}
+    keep = [t for t in graph.initializer if t.name in used]
+    del graph.node[:]
+    graph.node.extend(kept)
+    del graph.initializer[:]
+    graph.initializer.extend(keep + added)
+    return model, count
+
+
+def rewrite_conv_transpose(
+    model: onnx.ModelProto, min_rank: int = 3, fused: bool = False
+) -> tuple[onnx.ModelProto, int]:
     """Replace every decomposable ConvTranspose with >= ``min_rank`` spatial axes; returns (model, count).
 
-    2-D ConvTranspose is left alone by default: onnxruntime runs it well enough (a few ms here).
+    2-D ConvTranspose is left alone by default: onnxruntime runs it well enough (a few ms here). ``fused``: see
+    ``_subpixel_nodes``.
     """
     graph = model.graph
     inits = {t.name: t for t in graph.initializer}
@@ -136,7 +231,7 @@ def rewrite_conv_transpose(model: onnx.ModelProto, min_rank: int = 3) -> tuple[o
             new_nodes.append(node)
             continue
         bias = node.input[2] if len(node.input) > 2 and node.input[2] else None
-        nodes, extra = _subpixel_nodes(node, weight, bias, f"{node.name or node.output[0]}_subpixel")
+        nodes, extra = _subpixel_nodes(node, weight, bias, f"{node.name or node.output[0]}{SUBPIXEL_MARK}", fused)
         new_nodes += nodes
         added += extra
         count += 1
@@ -149,14 +244,181 @@ def rewrite_conv_transpose(model: onnx.ModelProto, min_rank: int = 3) -> tuple[o
     return model, count
 
 
+# Name suffix of the tap convolutions written by ``rewrite_narrow_conv3d``: their outputs are partial sums, not
+# activations, so ``rresm_infer.quantize`` keeps them float like the narrow convolution they replace.
+NARROW_TAPS_SUFFIX = "_narrow_taps"
+_END = np.iinfo(np.int64).max
+
+
+def _narrow_decomposable(node: onnx.NodeProto, weight: np.ndarray, max_out_channels: int) -> bool:
+    """3-D Conv, group 1, stride 1, no dilation, explicit pads, fewer than ``max_out_channels`` outputs, kd * kh > 1."""
+    a = _attrs(node)
+    if weight.ndim != 5 or weight.shape[0] >= max_out_channels or weight.shape[2] * weight.shape[3] < 2:
+        return False
+    if a.get("group", 1) != 1 or a.get("auto_pad", b"NOTSET") not in (b"NOTSET", "NOTSET"):
+        return False
+    return all(v == 1 for v in a.get("strides", [1] * 3)) and all(v == 1 for v in a.get("dilations", [1] * 3))
+
+
+def _narrow_nodes(node: onnx.NodeProto, weight: np.ndarray, bias: np.ndarray | None, prefix: str) -> tuple[list, list]:
+    """Nodes and initialisers computing ``node`` as one (1, 1, kw) Conv with a Cout-block per (kd, kh) tap + shifted Sum.
+
+    y[d, h] = sum_{a, b} u_ab[d + a, h + b] with u_ab = conv_(1,1,kw)(x, w[:, :, a, b]) on x padded like the original
+    (the D and H pads go to the tap conv, which then writes Dp x Hp positions); the Slices pick each tap's shifted window.
+    """
+    cout, _, kd, kh, kw = weight.shape
+    pads = _attrs(node).get("pads", [0] * 6)
+    taps = [(i, j) for i in range(kd) for j in range(kh)]
+    w2 = np.concatenate([weight[:, :, i:i + 1, j:j + 1, :] for i, j in taps], axis=0)  # [kd*kh*Cout, Cin, 1, 1, kw]
+    inits = [numpy_helper.from_array(w2, f"{prefix}_w")]
+    u = f"{prefix}{NARROW_TAPS_SUFFIX}"
+    nodes = [helper.make_node("Conv", [node.input[0], f"{prefix}_w"], [u], name=u, kernel_shape=[1, 1, kw], pads=pads,
+                              strides=[1, 1, 1], dilations=[1, 1, 1], group=1)]
+    parts = []
+    for t, (i, j) in enumerate(taps):
+        name = f"{prefix}_tap{i}{j}"
+        const = lambda n, v: inits.append(numpy_helper.from_array(np.asarray(v, dtype=np.int64), f"{name}_{n}"))  # noqa: E731
+        const("starts", [t * cout, i, j])
+        const("ends", [(t + 1) * cout, i - (kd - 1) if i < kd - 1 else _END, j - (kh - 1) if j < kh - 1 else _END])
+        const("axes", [1, 2, 3])
+        nodes.append(helper.make_node("Slice", [u, f"{name}_starts", f"{name}_ends", f"{name}_axes"], [name], name=name))
+        parts.append(name)
+    if bias is not None:
+        inits.append(numpy_helper.from_array(bias.reshape(1, cout, 1, 1, 1), f"{prefix}_bias"))
+        parts.append(f"{prefix}_bias")
+    nodes.append(helper.make_node("Sum", parts, [node.output[0]], name=f"{prefix}_sum"))
+    return nodes, inits
+
+
+def rewrite_narrow_conv3d(model: onnx.ModelProto, max_out_channels: int = 8) -> tuple[onnx.ModelProto, int]:
+    """Replace every 3-D Conv with fewer than ``max_out_channels`` outputs by tap convolutions; returns (model, count).
+
+    Why: onnxruntime's CPU 3-D Conv is an im2col (K = Cin * kd * kh * kw) plus a GEMM; with one output channel the
+    GEMM is a thin matrix-vector product and the 27x im2col is nearly all of the time (the regression head's 16 -> 1
+    conv ran at ~7 GFLOP/s beside ~50-90 for the 16-output convs). A (1, 1, kw) Conv writing one Cout block per
+    (kd, kh) tap needs a 3x im2col and a GEMM with kd*kh*Cout rows; the Slices and one Sum on Cout-channel maps are
+    cheap when Cout is small. Same products, summed in another order (float rounding only).
+    """
+    graph = model.graph
+    inits = {t.name: t for t in graph.initializer}
+    new_nodes, added, count = [], [], 0
+    for node in graph.node:
+        w = inits.get(node.input[1]) if node.op_type == "Conv" and len(node.input) > 1 else None
+        weight = numpy_helper.to_array(w) if w is not None else None
+        if weight is None or not _narrow_decomposable(node, weight, max_out_channels):
+            new_nodes.append(node)
+            continue
+        b = inits.get(node.input[2]) if len(node.input) > 2 and node.input[2] else None
+        if len(node.input) > 2 and node.input[2] and b is None:  # a computed bias: leave the node alone
+            new_nodes.append(node)
+            continue
+        bias = None if b is None else numpy_helper.to_array(b)
+        nodes, extra = _narrow_nodes(node, weight, bias, node.name or node.output[0])
+        new_nodes += nodes
+        added += extra
+        count += 1
+    used = {i for n in new_nodes for i in n.input}
+    keep = [t for t in graph.initializer if t.name in used]
+    del graph.node[:]
+    graph.node.extend(new_nodes)
+    del graph.initializer[:]
+    graph.initializer.extend(keep + added)
+    return model, count
+
+
+# Name suffixes of the nodes written by ``rewrite_conv3d_depth_concat`` (``rresm_infer.quantize`` quantises the Slices
+# and the Concat, so the stacking runs on uint8, and leaves the Pad float).
+DEPTH_PAD_SUFFIX, DEPTH_TAP_SUFFIX, DEPTH_CONCAT_SUFFIX = "_depth_pad", "_depth_tap", "_depth_concat"
+
+
+def rewrite_conv3d_depth_concat(model: onnx.ModelProto, max_in_channels: int = 16) -> tuple[onnx.ModelProto, int]:
+    """Rewrite 3-D Convs with <= ``max_in_channels`` inputs as a depth-tap Concat and a (1, kh, kw) Conv.
+
+    y = conv_(kd,kh,kw)(x) = conv_(1,kh,kw)(concat_c(x_pad[d + 0], ..., x_pad[d + kd - 1])): the kd depth-shifted
+    copies of the D-padded input stacked on channels, the weight's depth taps moved to its input channels.
+
+    For the int8 graph, not the float one: onnxruntime's QLinearConv (MLAS's indirect symmetric kernel on VNNI)
+    walks one pointer per kernel tap and output voxel; with 8 or 16 input channels each pointer feeds only 2-4 VNNI
+    dot products and the 27-tap 3-D convs on the full-resolution cost volume (16 -> 16 regression head, 8 -> 16
+    first aggregation conv) ran at a fraction of the deeper ones' rate, slower than their float version. Stacking
+    the depth taps gives 9 pointers of 3x the channels. In float (im2col + SGEMM) it only adds the copies.
+    Only stride 1 and no dilation along D; group 1.
+    """
+    graph = model.graph
+    inits = {t.name: t for t in graph.initializer}
+    new_nodes, added, count = [], [], 0
+    for node in graph.node:
+        w = inits.get(node.input[1]) if node.op_type == "Conv" and len(node.input) > 1 else None
+        weight = numpy_helper.to_array(w) if w is not None else None
+        a = _attrs(node)
+        if (weight is None or weight.ndim != 5 or weight.shape[1] > max_in_channels or weight.shape[2] < 2
+                or a.get("group", 1) != 1 or a.get("auto_pad", b"NOTSET") not in (b"NOTSET", "NOTSET")
+                or a.get("strides", [1] * 3)[0] != 1 or a.get("dilations", [1] * 3)[0] != 1):
+            new_nodes.append(node)
+            continue
+        cout, cin, kd, kh, kw = weight.shape
+        pads = a.get("pads", [0] * 6)
+        prefix = node.name or node.output[0]
+
+        def c(n: str, v: list[int], prefix: str = prefix) -> str:
+            added.append(numpy_helper.from_array(np.asarray(v, dtype=np.int64), f"{prefix}_{n}"))
+            return f"{prefix}_{n}"
+
+        x = node.input[0]
+        if pads[0] or pads[3]:
+            xp = f"{prefix}{DEPTH_PAD_SUFFIX}"
+            new_nodes.append(helper.make_node("Pad", [x, c("depth_pads", [0, 0, pads[0], 0, 0, 0, 0, pads[3], 0, 0])], [xp],
+                                              name=xp, mode="constant"))
+            x = xp
+        taps, axis = [], c("tap_axis", [2])
+        for i in range(kd):
+            t = f"{prefix}{DEPTH_TAP_SUFFIX}{i}"
+            end = i - (kd - 1) if i < kd - 1 else _END
+            inputs = [x, c(f"tap{i}_start", [i]), c(f"tap{i}_end", [end]), axis]
+            new_nodes.append(helper.make_node("Slice", inputs, [t], name=t))
+            taps.append(t)
+        cat = f"{prefix}{DEPTH_CONCAT_SUFFIX}"
+        new_nodes.append(helper.make_node("Concat", taps, [cat], name=cat, axis=1))
+        w2 = np.concatenate([weight[:, :, i:i + 1] for i in range(kd)], axis=1)  # [Cout, kd * Cin, 1, kh, kw]
+        added.append(numpy_helper.from_array(w2, f"{prefix}_depth_w"))
+        conv = helper.make_node("Conv", [cat, f"{prefix}_depth_w", *node.input[2:]], list(node.output), name=node.name,
+                                kernel_shape=[1, kh, kw], pads=[0, pads[1], pads[2], 0, pads[4], pads[5]],
+                                strides=[1, *a.get("strides", [1] * 3)[1:]], dilations=[1, *a.get("dilations", [1] * 3)[1:]])
+        new_nodes.append(conv)
+        count += 1
+    used = {i for n in new_nodes for i in n.input}
+    keep = [t for t in graph.initializer if t.name in used]
+    del graph.node[:]
+    graph.node.extend(new_nodes)
+    del graph.initializer[:]
+    graph.initializer.extend(keep + [t for t in added if t.name in used])
+    return model, count
+
+
+def optimize_model(model: onnx.ModelProto, fused_subpixel: bool = False) -> tuple[onnx.ModelProto, dict[str, int]]:
+    """All rewrites, in order; returns the model and the number of nodes each rewrite replaced.
+
+    ``fused_subpixel``: one Conv for all parities of a ConvTranspose (what ``rresm_infer.quantize`` uses: one
+    QLinearConv with 8 x Cout outputs beats eight narrow ones); the float graph keeps one Conv per parity, which
+    onnxruntime runs faster than the fused kernel's 2.4x multiply-adds (34 vs 42 ms on conv6 at 512x640).
+    """
+    counts = {}
+    model, counts["conv_transpose_batchnorm_folded"] = fold_batchnorm_into_conv_transpose(model)
+    model, counts["conv_transpose_subpixel"] = rewrite_conv_transpose(model, fused=fused_subpixel)
+    model, counts["narrow_conv3d_taps"] = rewrite_narrow_conv3d(model)
+    return model, counts
+
+
 def optimize_file(src: str | Path, dst: str | Path) -> int:
     """Rewrite ``src`` into ``dst`` (metadata kept, plus ``graph_rewrites``); returns the number of nodes rewritten."""
-    model = onnx.load(str(src))
-    model, count = rewrite_conv_transpose(model)
-    model.metadata_props.append(onnx.StringStringEntryProto(key="graph_rewrites", value=f"conv_transpose_subpixel:{count}"))
+    model, counts = optimize_model(onnx.load(str(src)))
+    for entry in [e for e in model.metadata_props if e.key == "graph_rewrites"]:  # a re-run records only its own
+        model.metadata_props.remove(entry)
+    model.metadata_props.append(onnx.StringStringEntryProto(
+        key="graph_rewrites", value=",".join(f"{k}:{v}" for k, v in counts.items())))
     onnx.checker.check_model(model)
     onnx.save(model, str(dst))
-    return count
+    return sum(counts.values())
 
 
 def max_difference(a: str | Path, b: str | Path, height: int, width: int, seed: int = 0) -> float:
@@ -175,8 +437,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("dst")
     p.add_argument("--verify", metavar="HxW", help="compare both graphs on a random pair of this size")
     args = p.parse_args(argv)
-    count = optimize_file(args.src, args.dst)
-    print(f"wrote {args.dst}: {count} ConvTranspose node(s) rewritten as sub-pixel Convs")
+    optimize_file(args.src, args.dst)
+    rewrites = {p.key: p.value for p in onnx.load(args.dst, load_external_data=False).metadata_props}["graph_rewrites"]
+    print(f"wrote {args.dst}: nodes rewritten {rewrites}")
     if args.verify:
         h, w = (int(v) for v in args.verify.lower().split("x"))
         print(f"max |disparity difference| at {h}x{w}: {max_difference(args.src, args.dst, h, w):.2e} px")
