@@ -1,16 +1,24 @@
 """Static int8 (QDQ) quantisation of an RRESM ONNX graph, calibrated on synthetic endoscope pairs.
 
-    python -m rresm_infer.quantize IN.onnx OUT.int8.onnx [--pairs 8] [--size 256x320] [--ops Conv]
+    python -m rresm_infer.quantize IN.onnx OUT.int8.onnx [--pairs 8] [--size 256x320] [--ops Conv,Relu]
     python -m rresm_infer.quantize IN.onnx OUT.int8.onnx --compare-only    # the change on the real pairs only
 
-After writing, it reports the mean |disparity change| (px) of OUT against IN on the real pairs of ../shared/data
-(Middlebury Motorcycle as given, the SCARED ds1 kf1 raw pair rectified by the SDK), where that folder exists.
+IN is the exported float graph: the rewrites of ``rresm_infer.optimize`` are applied first (ConvTranspose as one
+fused sub-pixel Conv, which int8 runs faster than the float graph's one Conv per parity; narrow 3-D Convs as tap
+convolutions). After writing, it reports the mean |disparity change| (px) of OUT against IN on the real pairs of
+../shared/data (Middlebury Motorcycle as given, the SCARED ds1 kf1 raw pair rectified by the SDK), where that folder
+exists.
 
 The written file is a separate model: the runtime runs it only when a user passes it (``DepthEstimator(model=...)``
-or ``rresm-bench --int8``); nothing switches precision silently. Quantisation is limited to ``--ops`` (default Conv,
-where the time goes); the Mamba2 scan, softmax regression and normalisations stay float, because their dynamic
-ranges (exp of cumulated decays, softmax logits) do not survive 8 bits. Weights are per-channel symmetric int8,
-activations uint8 with MinMax ranges over the calibration pairs (U8S8 is the pairing MLAS's VNNI/AMX kernels take).
+or ``rresm-bench --int8``); nothing switches precision silently. Quantisation is limited to ``--ops`` (default Conv
+and the Relus, which fold into the Convs' uint8 ranges) plus pure data movement around quantised Convs (the
+depth-tap stacking and the sub-pixel interleave); the cost volume, the Mamba2 scan, softmax regression and
+normalisations stay float, because their dynamic ranges (products of features, exp of cumulated decays, softmax
+logits) do not survive 8 bits. Weights are per-channel symmetric int8, activations uint8 with MinMax ranges over the
+calibration pairs (U8S8 is the pairing MLAS's VNNI/AMX kernels take; percentile ranges cost accuracy here, entropy
+gave MinMax's). Convs with fewer than 8 outputs stay float, and any named in ``--keep-float``. 3-D Convs with <= 16
+input channels get their depth taps stacked on channels first (``rresm_infer.optimize.rewrite_conv3d_depth_concat``):
+MLAS's int8 kernel runs them 2-3x faster that way.
 
 Calibration pairs come from ``export.synthetic.render_pair`` (numpy/OpenCV only, no torch) and are fed as the graph
 expects: RGB / 255, N x 3 x H x W float32.
@@ -53,50 +61,189 @@ def quantize_file(
     dst: str | Path,
     pairs: int = 8,
     size: tuple[int, int] = (256, 320),
-    op_types: tuple[str, ...] = ("Conv",),
+    op_types: tuple[str, ...] = ("Conv", "Relu"),
     min_out_channels: int = 8,
+    depth_concat_max_in: int = 16,
+    keep_float: tuple[str, ...] = (),
 ) -> None:
     """Write the int8 QDQ version of ``src`` to ``dst``, calibrated on ``pairs`` synthetic pairs of ``size`` (h, w).
 
     Convs with fewer than ``min_out_channels`` outputs stay float: onnxruntime's QLinearConv has no blocked kernel
     for them (the 3-D 16 -> 1 regression conv took 3x its float time), and they are the ones that write the
-    disparity logits and the refinement residual, where 8 bits cost the most accuracy.
+    disparity logits and the refinement residual, where 8 bits cost the most accuracy; so do the tap convolutions
+    ``rresm_infer.optimize`` writes for them.
+
+    Relu is quantised with Conv: the quantiser then drops a Relu that follows a Conv into the Conv's output range
+    (asymmetric uint8 clips at the zero point), so Conv -> Relu -> Conv stays uint8 end to end; with Conv alone every
+    such Relu was a DequantizeLinear, a float Relu and a QuantizeLinear over the whole activation.
+
+    3-D Convs with <= ``depth_concat_max_in`` input channels (0: none) are first rewritten as a depth-tap Concat and
+    a (1, kh, kw) Conv (``rresm_infer.optimize.rewrite_conv3d_depth_concat``), the Slices and Concat quantised too.
+    Convs whose name contains one of ``keep_float`` stay float (for sensitivity studies).
     """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    from .optimize import (DEPTH_CONCAT_SUFFIX, DEPTH_TAP_SUFFIX, SUBPIXEL_MARK, optimize_model,
+                           rewrite_conv3d_depth_concat)
 
     feeds = list(calibration_pairs(pairs, *size))
     with tempfile.TemporaryDirectory() as tmp:
         # Shape inference and the basic fusions first (Conv+BN folded), as onnxruntime recommends: ranges are then
         # taken on the tensors that will actually be quantised.
-        pre = Path(tmp) / "pre.onnx"
-        quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+        pre, rewritten = Path(tmp) / "pre.onnx", Path(tmp) / "rewritten.onnx"
+        # The float rewrites first, with the sub-pixel parities fused into one Conv (the int8 choice); a graph that
+        # went through rresm_infer.optimize already has no ConvTranspose left and keeps its one-Conv-per-parity form.
+        onnx.save(optimize_model(onnx.load(str(src)), fused_subpixel=True)[0], str(rewritten))
+        quant_pre_process(str(rewritten), str(pre), skip_symbolic_shape=True)
         graph = onnx.load(str(pre))
+        stacked = 0
+        if depth_concat_max_in:
+            graph, stacked = rewrite_conv3d_depth_concat(graph, depth_concat_max_in)
         for i, node in enumerate(graph.graph.node):  # exclusion goes by node name: every node needs one
             node.name = node.name or f"{node.op_type}_{i}"
         onnx.save(graph, str(pre))
         kept_float = narrow_convs(graph, min_out_channels)
+        kept_float += [n.name for n in graph.graph.node
+                       if n.op_type == "Conv" and n.name not in kept_float and any(k in n.name for k in keep_float)]
+        stacking = [n.name for n in graph.graph.node
+                    if (n.op_type == "Slice" and DEPTH_TAP_SUFFIX in n.name) or n.name.endswith(DEPTH_CONCAT_SUFFIX)]
+        # The sub-pixel interleave after a quantised Conv (Reshape, Transpose, DepthToSpace: pure data movement, the
+        # quantiser gives them their input's scale) runs on uint8 and dequantises once, after it.
+        interleave = [n.name for n in graph.graph.node
+                      if SUBPIXEL_MARK in n.name and n.op_type in ("Reshape", "Transpose", "DepthToSpace")]
+        chosen = [n.name for n in graph.graph.node if n.op_type in op_types and n.name not in kept_float]
+        chosen += stacking + interleave
+        moved = {"Slice", "Concat", "Reshape", "Transpose", "DepthToSpace"}
         quantize_static(
             str(pre), str(dst), _Reader(feeds),
-            quant_format=QuantFormat.QDQ, op_types_to_quantize=list(op_types), per_channel=True,
+            quant_format=QuantFormat.QDQ, op_types_to_quantize=sorted({*op_types, *moved}), per_channel=True,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax,
             extra_options={"ActivationSymmetric": False, "WeightSymmetric": True}, nodes_to_exclude=kept_float,
+            nodes_to_quantize=chosen,
         )
     model = onnx.load(str(dst))
+    stacked_uint8 = stack_depth_taps_in_uint8(model)
+    shapes_from_codes(model)
     source = {p.key: p.value for p in onnx.load(str(src), load_external_data=False).metadata_props}
     del model.metadata_props[:]
     for key, value in {**source, "precision": "int8-qdq", "quantized_ops": ",".join(op_types),
                        "calibration": f"{pairs} synthetic pairs {size[0]}x{size[1]}",
-                       "float_convs": str(len(kept_float))}.items():
+                       "float_convs": str(len(kept_float)),
+                       "depth_stacked_convs": f"{stacked} ({stacked_uint8} on uint8)"}.items():
         model.metadata_props.append(onnx.StringStringEntryProto(key=key, value=value))
     onnx.save(model, str(dst))
 
 
+def stack_depth_taps_in_uint8(model: onnx.ModelProto) -> int:
+    """Run each depth-tap stacking (Pad, Slices, Concat before a stacked Conv) on uint8; returns how many.
+
+    The quantiser leaves the Pad float (onnxruntime has no QDQ Pad fusion) and with it the Slices, then quantises
+    each Slice output and the Concat output separately: three float copies of the volume and four QuantizeLinears.
+    All of these carry the same range (the Concat's: the input's, plus the zero padding), so the stacking is exact
+    on the uint8 codes: one QuantizeLinear with the Concat's scale and zero point in front (none when the input
+    already comes out of a DequantizeLinear with those), a Pad with the zero point, uint8 Slices and Concat, and the
+    Concat's DequantizeLinear in front of the Conv, which onnxruntime then fuses into a QLinearConv.
+    """
+    from onnx import helper, numpy_helper
+
+    from .optimize import DEPTH_CONCAT_SUFFIX, DEPTH_PAD_SUFFIX, DEPTH_TAP_SUFFIX
+
+    graph = model.graph
+    inits = {t.name: t for t in graph.initializer}
+    producer = {o: n for n in graph.node for o in n.output}
+    consumers: dict[str, list] = {}
+    for n in graph.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    value = lambda name: numpy_helper.to_array(inits[name]) if name in inits else None  # noqa: E731
+    drop, count = set(), 0
+    for cat in [n for n in graph.node if n.op_type == "Concat" and n.name.endswith(DEPTH_CONCAT_SUFFIX)]:
+        prefix = cat.name[: -len(DEPTH_CONCAT_SUFFIX)]
+        q_c = consumers.get(cat.output[0], [])
+        if len(q_c) != 1 or q_c[0].op_type != "QuantizeLinear" or len(consumers.get(q_c[0].output[0], [])) != 1:
+            continue
+        q_c = q_c[0]
+        dq_c = consumers[q_c.output[0]][0]
+        if dq_c.op_type != "DequantizeLinear" or value(q_c.input[1]) is None or value(q_c.input[1]).size != 1:
+            continue
+        scale, zero = q_c.input[1], q_c.input[2]
+        old, taps = [cat, q_c], []
+        for i in cat.input:  # tap i: Slice -> QuantizeLinear -> DequantizeLinear -> Concat (or Slice -> Concat)
+            node = producer[i]
+            while node.op_type in ("QuantizeLinear", "DequantizeLinear"):
+                old.append(node)
+                node = producer[node.input[0]]
+            if node.op_type != "Slice" or DEPTH_TAP_SUFFIX not in node.name:
+                break
+            taps.append(node)
+        else:
+            pad = producer.get(taps[0].input[0])
+            pad = pad if pad is not None and pad.name == f"{prefix}{DEPTH_PAD_SUFFIX}" else None
+            source = pad.input[0] if pad is not None else taps[0].input[0]
+            src_node = producer.get(source)
+            nodes = []
+            if (src_node is not None and src_node.op_type == "DequantizeLinear"
+                    and np.array_equal(value(src_node.input[1]), value(scale))
+                    and np.array_equal(value(src_node.input[2]), value(zero))):
+                codes = src_node.input[0]  # already uint8 with these parameters
+            else:
+                codes = f"{prefix}_depth_codes"
+                nodes.append(helper.make_node("QuantizeLinear", [source, scale, zero], [codes], name=codes))
+            if pad is not None:
+                padded = f"{prefix}_depth_pad_codes"
+                nodes.append(helper.make_node("Pad", [codes, pad.input[1], zero], [padded], name=padded, mode="constant"))
+                old.append(pad)
+                codes = padded
+            for t in taps:
+                nodes.append(helper.make_node("Slice", [codes, *t.input[1:]], [f"{t.name}_codes"], name=f"{t.name}_codes"))
+            old += taps
+            nodes.append(helper.make_node("Concat", [f"{t.name}_codes" for t in taps], [f"{cat.name}_codes"],
+                                          name=f"{cat.name}_codes", axis=1))
+            dq_c.input[0] = f"{cat.name}_codes"
+            at = list(graph.node).index(cat)
+            for k, n in enumerate(nodes):
+                graph.node.insert(at + k, n)
+            drop.update(id(n) for n in old)
+            count += 1
+    kept = [n for n in graph.node if id(n) not in drop]
+    del graph.node[:]
+    graph.node.extend(kept)
+    used = {i for n in kept for i in n.input}
+    unused = [t for t in graph.initializer if t.name not in used]  # the dropped Q/DQ pairs' scales and zero points
+    for t in unused:
+        graph.initializer.remove(t)
+    return count
+
+
+def shapes_from_codes(model: onnx.ModelProto) -> int:
+    """Point every Shape that reads a DequantizeLinear's output at its uint8 input (same shape); returns how many.
+
+    A Shape alone (e.g. the sub-pixel rewrite's output-shape arithmetic) otherwise keeps a DequantizeLinear of a
+    whole activation alive whose float result nothing else reads.
+    """
+    producer = {o: n for n in model.graph.node for o in n.output}
+    count = 0
+    for node in model.graph.node:
+        source = producer.get(node.input[0]) if node.op_type == "Shape" else None
+        if source is not None and source.op_type == "DequantizeLinear":
+            node.input[0] = source.input[0]
+            count += 1
+    used = {i for n in model.graph.node for i in n.input} | {o.name for o in model.graph.output}
+    dead = [n for n in model.graph.node if n.op_type == "DequantizeLinear" and n.output[0] not in used]
+    for n in dead:
+        model.graph.node.remove(n)
+    return count
+
+
 def narrow_convs(model: onnx.ModelProto, min_out_channels: int) -> list[str]:
-    """Names of the Conv nodes whose weight initializer has fewer than ``min_out_channels`` output channels."""
+    """Names of the Conv nodes that stay float: fewer than ``min_out_channels`` outputs, or a narrow conv's taps."""
+    from .optimize import NARROW_TAPS_SUFFIX
+
     shapes = {t.name: tuple(t.dims) for t in model.graph.initializer}
     return [n.name for n in model.graph.node
-            if n.op_type == "Conv" and len(n.input) > 1 and n.input[1] in shapes and shapes[n.input[1]][0] < min_out_channels]
+            if n.op_type == "Conv" and len(n.input) > 1 and n.input[1] in shapes
+            and (shapes[n.input[1]][0] < min_out_channels or n.name.endswith(NARROW_TAPS_SUFFIX))]
 
 
 def real_pairs(data: Path) -> list[tuple[str, Path, Path, Path | None]]:
@@ -135,14 +282,18 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("dst")
     p.add_argument("--pairs", type=int, default=8, help="calibration pairs (default 8)")
     p.add_argument("--size", default="256x320", help="calibration size HxW, multiples of 32 (default 256x320)")
-    p.add_argument("--ops", default="Conv", help="comma-separated op types to quantise (default Conv)")
+    p.add_argument("--ops", default="Conv,Relu", help="comma-separated op types to quantise (default Conv,Relu)")
     p.add_argument("--min-out-channels", type=int, default=8, help="Convs with fewer outputs stay float (default 8)")
+    p.add_argument("--depth-concat-max-in", type=int, default=16,
+                   help="3-D Convs with at most this many inputs get their depth taps stacked on channels (0: none)")
+    p.add_argument("--keep-float", default="", help="comma-separated name fragments of Convs to keep float")
     p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     p.add_argument("--compare-only", action="store_true", help="do not quantise; compare DST against SRC")
     args = p.parse_args(argv)
     if not args.compare_only:
         h, w = (int(v) for v in args.size.lower().split("x"))
-        quantize_file(args.src, args.dst, args.pairs, (h, w), tuple(args.ops.split(",")), args.min_out_channels)
+        quantize_file(args.src, args.dst, args.pairs, (h, w), tuple(args.ops.split(",")), args.min_out_channels,
+                      args.depth_concat_max_in, tuple(k for k in args.keep_float.split(",") if k))
         print(f"wrote {args.dst}")
     rows = disparity_change(args.src, args.dst, args.data)
     if not rows:

@@ -61,3 +61,66 @@ def test_quantized_graph_keeps_contract_and_is_close(tmp_path):
     ref = ort.InferenceSession(str(src), providers=["CPUExecutionProvider"]).run(None, feeds)[0]
     assert got.shape == ref.shape
     assert np.abs(got - ref).mean() <= 0.05 * np.abs(ref).mean() + 1e-3
+
+
+def _conv3d_stereo(path):
+    """A stand-in with the real graph's 3-D part: pair -> 2-D conv -> volume [N, 4, 4, ., .] -> 3-D convs with Relus ->
+    a 8 -> 1 3-D conv -> mean over depth. Shapes are read off the input, so any size runs."""
+    rng = np.random.default_rng(1)
+    init = lambda name, *shape: numpy_helper.from_array(  # noqa: E731
+        (rng.standard_normal(shape) / np.sqrt(np.prod(shape[1:]))).astype(np.float32), name)
+    i64 = lambda name, v: numpy_helper.from_array(np.asarray(v, dtype=np.int64), name)  # noqa: E731
+    inits = [init("w0", 16, 6, 3, 3), init("w1", 8, 4, 3, 3, 3), init("b1", 8), init("w2", 8, 8, 3, 3, 3),
+             init("w3", 1, 8, 3, 3, 3), i64("vol", [0, 4, 4, 0, -1]), i64("s0", [0]), i64("s1", [1]), i64("ax1", [1])]
+    nodes = [
+        helper.make_node("Concat", ["left", "right"], ["both"], axis=1),
+        helper.make_node("Conv", ["both", "w0"], ["f"], name="conv0", pads=[1] * 4),
+        helper.make_node("Reshape", ["f", "vol"], ["v"], name="vol"),
+        helper.make_node("Conv", ["v", "w1", "b1"], ["c1"], name="conv1", pads=[1] * 6),
+        helper.make_node("Relu", ["c1"], ["r1"], name="relu1"),
+        helper.make_node("Conv", ["r1", "w2"], ["c2"], name="conv2", pads=[1] * 6),
+        helper.make_node("Relu", ["c2"], ["r2"], name="relu2"),
+        helper.make_node("Conv", ["r2", "w3"], ["c3"], name="conv3", pads=[1] * 6),
+        helper.make_node("ReduceMean", ["c3"], ["m"], name="mean", axes=[2], keepdims=0),
+        helper.make_node("Slice", ["left", "s0", "s1", "ax1"], ["l1"], name="l1"),
+        helper.make_node("Shape", ["l1"], ["shape"], name="shape"),
+        helper.make_node("Reshape", ["m", "shape"], ["disparity"], name="out"),
+    ]
+    spec = lambda n, c: helper.make_tensor_value_info(n, TensorProto.FLOAT, ["N", c, "H", "W"])  # noqa: E731
+    graph = helper.make_graph(nodes, "toy3d", [spec("left", 3), spec("right", 3)], [spec("disparity", 1)], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    for k, v in {"model_name": "toy3d", "pad_multiple": "32", "max_disparity": "192", "input_color_order": "RGB",
+                 "input_range": "0..1"}.items():
+        model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
+    onnx.save(model, str(path))
+    return path
+
+
+def test_rewritten_3d_graph_quantises_with_relus_folded_and_narrow_taps_float(tmp_path):
+    from rresm_infer.optimize import NARROW_TAPS_SUFFIX, optimize_file
+
+    src = _conv3d_stereo(tmp_path / "fp32.onnx")
+    opt = tmp_path / "opt.onnx"
+    assert optimize_file(src, opt) == 1  # the 8 -> 1 3-D conv becomes tap convolutions
+    dst = tmp_path / "int8.onnx"
+    quantize_file(opt, dst, pairs=2, size=(64, 96))
+    model = onnx.load(str(dst))
+    meta = {p.key: p.value for p in model.metadata_props}
+    # 4 -> 8 and 8 -> 8 get their depth taps stacked, the stacking on uint8 codes; the narrow conv's taps stay float
+    assert meta["depth_stacked_convs"] == "2 (2 on uint8)" and meta["float_convs"] == "1"
+    onnx.checker.check_model(model)
+    ops = [n.op_type for n in model.graph.node]
+    assert "Relu" not in ops  # folded into the preceding Convs' uint8 ranges
+    producer = {o: n for n in model.graph.node for o in n.output}
+    for cat in (n for n in model.graph.node if n.op_type == "Concat" and n.name.endswith("_codes")):
+        pad = producer[producer[cat.input[0]].input[0]]  # Concat <- Slice <- Pad <- QuantizeLinear
+        assert pad.op_type == "Pad" and producer[pad.input[0]].op_type == "QuantizeLinear"
+    inits = {t.name for t in model.graph.initializer}
+    for n in model.graph.node:
+        if n.op_type == "Conv":
+            assert (n.input[1] in inits) == n.name.endswith(NARROW_TAPS_SUFFIX)  # only the taps read float weights
+    feeds = next(calibration_pairs(1, 64, 96, seed=7))
+    ref = ort.InferenceSession(str(src), providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+    got = StereoSession(dst, providers="cpu").run(feeds["left"], feeds["right"])
+    assert got.shape == ref.shape
+    assert np.abs(got - ref).mean() <= 0.05 * np.abs(ref).mean() + 1e-3
