@@ -4,7 +4,7 @@
 
 Paths (rows), each through the same SDK pipeline (rectify -> pre-process -> inference -> depth):
   ort-fp32          the model on onnxruntime's CPU provider, intra-op threads = physical cores
-  ort-fp32-subpixel the same weights after ``rresm_infer.optimize`` (3-D ConvTranspose as sub-pixel Convs)
+  ort-fp32-opt      the same weights after ``rresm_infer.optimize`` (sub-pixel ConvTranspose, narrow-Conv taps)
   ort-int8          a model written by ``rresm_infer.quantize`` (only with --int8; never chosen silently)
   torch-fp32        PyTorch eager on the same weights (only where torch imports and the weights are known:
                     --checkpoint, or the random-weight graph this command exports itself when no model exists)
@@ -276,9 +276,9 @@ def available_rows(model: Path, checkpoint: Path | None, int8: Path | None, work
     from .optimize import optimize_file
 
     rows = [RowSpec("ort-fp32", "onnx", str(model), threads=threads)]
-    subpixel = workdir / f"{model.stem}.subpixel.onnx"
+    subpixel = workdir / f"{model.stem}.opt.onnx"
     if optimize_file(model, subpixel):
-        rows.append(RowSpec("ort-fp32-subpixel", "onnx", str(subpixel), threads=threads))
+        rows.append(RowSpec("ort-fp32-opt", "onnx", str(subpixel), threads=threads))
     if int8 is not None:
         rows.append(RowSpec("ort-int8", "onnx", str(int8), threads=threads))
     if checkpoint is not None and _torch_version() is not None:
@@ -331,17 +331,17 @@ def run_benchmark(
             matmul.append(matmul_gflops())
             log(f"{h}x{w}: round {r + 1}/{repeats}")
         del paths
-        flops_cache: dict[str, int] = {}
+        # One count for every network row: the exported graph's, at the size the estimator feeds it (padded to the
+        # model's own pad_multiple). The rewrites and int8 compute the same network in another order or precision;
+        # counting their own graphs (padded tap convs, zero-padded fused sub-kernels) would credit them with work
+        # they add, not with speed.
+        base = next(s.model for s in rows if s.kind == "onnx" and s.model)
+        props = {p.key: p.value for p in onnx.load(base, load_external_data=False).metadata_props}
+        m = int(props.get("pad_multiple", "1"))
+        model_flops = count_flops(base, -(-h // m) * m, -(-w // m) * m)["total"]
         for spec in rows:
             stats = {k: summary([s[k] for s in samples[spec.name]]) for k in (*STAGES, "total")}
-            flops = None
-            if spec.kind != "sgbm" and spec.model:
-                if spec.model not in flops_cache:
-                    # Counted at the size the estimator feeds the graph: padded to the model's own pad_multiple.
-                    props = {p.key: p.value for p in onnx.load(spec.model, load_external_data=False).metadata_props}
-                    m = int(props.get("pad_multiple", "1"))
-                    flops_cache[spec.model] = count_flops(spec.model, -(-h // m) * m, -(-w // m) * m)["total"]
-                flops = flops_cache[spec.model]
+            flops = model_flops if spec.kind != "sgbm" else None
             row = {"size": [h, w], "path": spec.name, "stages_ms": {k: stats[k] for k in STAGES}, "total_ms": stats["total"],
                    "flops": flops, "gflops_per_s": flops / stats["inference"]["median"] / 1e6 if flops else None,
                    "peak_rss_mb": peak_memory_mb(spec, w, h) if memory else None}

@@ -25,7 +25,7 @@ def test_json_structure(report):
     assert {"machine", "settings", "matmul_gflops", "results"} <= data.keys()
     assert data["matmul_gflops"]["median"] > 0 and data["machine"]["physical_cores"] >= 1
     paths = {r["path"] for r in data["results"]}
-    assert {"ort-fp32", "ort-fp32-subpixel", "torch-fp32", "sgbm"} <= paths
+    assert {"ort-fp32", "ort-fp32-opt", "torch-fp32", "sgbm"} <= paths
     assert {tuple(r["size"]) for r in data["results"]} == {(64, 96), (96, 128)}
     for r in data["results"]:
         assert set(r["stages_ms"]) == set(STAGES)
