@@ -13,8 +13,13 @@ class DisparityHead(nn.Module):
 
     mode "full" (the release): trilinear upsample of the cost to [max_disp, H, W], softmax over all max_disp
     disparities, expectation over d = 0..max_disp-1. Memory: max_disp x H x W floats (1 GB at 1024x1280).
-    mode "quarter": softmax over the D = max_disp/4 planes at 1/4, expectation of 4 d, bilinear upsample of the
-    disparity map; 16 x less memory and work, at the cost of sub-quarter-pixel detail that HFDO is there to restore.
+    mode "quarter": softmax over the D = max_disp/4 planes at 1/4, expectation of 4 d, a fixed [1 2 1] / 4 blur in H
+    and W, bilinear upsample of the disparity map; 16 x less memory and work, at the cost of sub-quarter-pixel detail
+    that HFDO is there to restore. The blur has a zero at the 1/4 grid's Nyquist frequency: the hourglass's last
+    stride-2 ConvTranspose3d (k3, the release's) gives even and odd 1/4 positions different tap counts, and trained
+    models keep a period-2 checkerboard there that "full" mode's trilinear upsample of the cost hides but a bilinear
+    upsample of the disparity shows as a period-8 grid of about +-1 px (measured: the blur alone, added to a
+    1200-step model without retraining, took its EPE on four held-out synthetic pairs from 1.88 to 1.70 px).
     """
 
     def __init__(self, c: int, max_disp: int, mode: str = "full") -> None:
@@ -23,6 +28,9 @@ class DisparityHead(nn.Module):
             raise ValueError(f"unknown regression mode {mode!r}")
         self.max_disp, self.mode = max_disp, mode
         self.head = nn.Sequential(convbn3d(c, c), nn.Conv3d(c, 1, 3, 1, 1, bias=False))
+        taps = torch.tensor([1.0, 2.0, 1.0]) / 4.0
+        # Not in the state dict: a fixed filter, like HFDO's Haar kernels, but nothing a checkpoint needs to carry.
+        self.register_buffer("smooth", (taps[:, None] * taps[None, :])[None, None], persistent=False)
 
     def forward(self, cost: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         logits = self.head(cost)  # [N, 1, D, h, w]
@@ -35,4 +43,5 @@ class DisparityHead(nn.Module):
         scale = self.max_disp / prob.shape[1]
         values = torch.arange(prob.shape[1], dtype=prob.dtype, device=prob.device) * scale
         disp = (prob * values.view(1, -1, 1, 1)).sum(1, keepdim=True)  # [N, 1, h, w], full-resolution pixels
+        disp = F.conv2d(F.pad(disp, (1, 1, 1, 1), mode="replicate"), self.smooth)  # [N, 1, h, w]
         return F.interpolate(disp, size=size, mode="bilinear", align_corners=False)  # [N, 1, H, W]

@@ -1,0 +1,69 @@
+"""Disparity regression heads against a float64 numpy reference: soft-argmin, the 1/4 blur, the upsample."""
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from export.regression import DisparityHead
+
+
+class _Fixed(nn.Module):
+    """Stands in for the 3-D conv head: returns the given logits whatever the cost."""
+
+    def __init__(self, logits: torch.Tensor) -> None:
+        super().__init__()
+        self.logits = logits
+
+    def forward(self, cost: torch.Tensor) -> torch.Tensor:
+        return self.logits
+
+
+def _quarter_reference(logits: np.ndarray, max_disp: int, size: tuple[int, int]) -> np.ndarray:
+    """Per pixel softmax expectation of 4 d, [1 2 1]/4 blur with edge replication by loops, half-pixel bilinear."""
+    d, h, w = logits.shape
+    e = np.exp(logits - logits.max(0))
+    disp = (e * (np.arange(d) * (max_disp / d))[:, None, None]).sum(0) / e.sum(0)
+    padded = np.pad(disp, 1, mode="edge")
+    taps = np.array([1.0, 2.0, 1.0]) / 4
+    blurred = np.zeros_like(disp)
+    for y in range(h):
+        for x in range(w):
+            blurred[y, x] = sum(taps[i] * taps[j] * padded[y + i, x + j] for i in range(3) for j in range(3))
+    return cv2.resize(blurred, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
+
+
+def _head(logits: np.ndarray, max_disp: int) -> DisparityHead:
+    head = DisparityHead(1, max_disp, mode="quarter").eval()
+    head.head = _Fixed(torch.from_numpy(logits[None, None].astype(np.float32)))
+    return head
+
+
+def test_quarter_mode_matches_the_reference():
+    rng = np.random.default_rng(0)
+    logits = rng.normal(0, 2, (12, 6, 9))
+    got = _head(logits, 48)(torch.zeros(1), (24, 36))[0, 0].detach().numpy()
+    np.testing.assert_allclose(got, _quarter_reference(logits, 48, (24, 36)), atol=1e-4)
+
+
+def test_quarter_mode_removes_the_quarter_grid_checkerboard():
+    # Disparity 20 +- 2 px alternating on the 1/4 grid: what the stride-2 ConvTranspose3d leaves behind.
+    d, h, w = 48, 16, 16
+    yy, xx = np.mgrid[:h, :w]
+    target = 20 + 2 * (-1.0) ** (yy + xx)
+    logits = -0.5 * ((np.arange(d)[:, None, None] * 4 - target[None]) / 2.0) ** 2
+    out = _head(logits, 4 * d)(torch.zeros(1), (4 * h, 4 * w))[0, 0].detach().numpy()
+    inner = out[8:-8, 8:-8]
+    assert abs(inner.mean() - 20) < 0.05
+    assert np.abs(inner - inner.mean()).max() < 1e-3  # +-2 px in, nothing out: the blur's zero at Nyquist
+
+
+def test_constant_disparity_survives_exactly():
+    logits = np.zeros((8, 5, 7))  # uniform softmax: every pixel at the mean of 0, 4, ..., 28
+    out = _head(logits, 32)(torch.zeros(1), (20, 28))[0, 0].detach().numpy()
+    np.testing.assert_allclose(out, 14.0, atol=1e-5)
+
+
+def test_full_mode_has_no_blur_and_no_state_dict_change():
+    head = DisparityHead(4, 48, mode="full")
+    assert "smooth" not in head.state_dict()
+    assert set(DisparityHead(4, 48, mode="quarter").state_dict()) == set(head.state_dict())
