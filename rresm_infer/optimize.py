@@ -34,6 +34,16 @@ import onnx
 from onnx import helper, numpy_helper
 
 
+def _replace_nodes(graph: onnx.GraphProto, nodes: list[onnx.NodeProto], added: list[onnx.TensorProto]) -> None:
+    """Make ``nodes`` the graph's nodes, with ``added`` initializers, dropping initializers nothing reads any more."""
+    used = {i for n in nodes for i in n.input}
+    keep = [t for t in [*graph.initializer, *added] if t.name in used]
+    del graph.node[:]
+    graph.node.extend(nodes)
+    del graph.initializer[:]
+    graph.initializer.extend(keep)
+
+
 def _attrs(node: onnx.NodeProto) -> dict:
     return {a.name: helper.get_attribute_value(a) for a in node.attribute}
 
@@ -203,13 +213,7 @@ def fold_batchnorm_into_conv_transpose(model: onnx.ModelProto) -> tuple[onnx.Mod
         node.output[0] = bn.output[0]
         drop.add(id(bn))
         count += 1
-    kept = [n for n in graph.node if id(n) not in drop]
-    used = {i for n in kept for i in n.input}
-    keep = [t for t in graph.initializer if t.name in used]
-    del graph.node[:]
-    graph.node.extend(kept)
-    del graph.initializer[:]
-    graph.initializer.extend(keep + added)
+    _replace_nodes(graph, [n for n in graph.node if id(n) not in drop], added)
     return model, count
 
 
@@ -235,12 +239,7 @@ def rewrite_conv_transpose(
         new_nodes += nodes
         added += extra
         count += 1
-    used = {i for n in new_nodes for i in n.input}
-    keep = [t for t in graph.initializer if t.name in used]
-    del graph.node[:]
-    graph.node.extend(new_nodes)
-    del graph.initializer[:]
-    graph.initializer.extend(keep + added)
+    _replace_nodes(graph, new_nodes, added)
     return model, count
 
 
@@ -317,12 +316,7 @@ def rewrite_narrow_conv3d(model: onnx.ModelProto, max_out_channels: int = 8) -> 
         new_nodes += nodes
         added += extra
         count += 1
-    used = {i for n in new_nodes for i in n.input}
-    keep = [t for t in graph.initializer if t.name in used]
-    del graph.node[:]
-    graph.node.extend(new_nodes)
-    del graph.initializer[:]
-    graph.initializer.extend(keep + added)
+    _replace_nodes(graph, new_nodes, added)
     return model, count
 
 
@@ -386,12 +380,7 @@ def rewrite_conv3d_depth_concat(model: onnx.ModelProto, max_in_channels: int = 1
                                 strides=[1, *a.get("strides", [1] * 3)[1:]], dilations=[1, *a.get("dilations", [1] * 3)[1:]])
         new_nodes.append(conv)
         count += 1
-    used = {i for n in new_nodes for i in n.input}
-    keep = [t for t in graph.initializer if t.name in used]
-    del graph.node[:]
-    graph.node.extend(new_nodes)
-    del graph.initializer[:]
-    graph.initializer.extend(keep + [t for t in added if t.name in used])
+    _replace_nodes(graph, new_nodes, added)
     return model, count
 
 
