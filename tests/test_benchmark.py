@@ -1,5 +1,6 @@
 """rresm-bench end to end at toy sizes: JSON structure, stage times adding up, FLOP counting on a known graph."""
 import json
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -13,9 +14,12 @@ from rresm_infer.flops import count_flops
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
-    pytest.importorskip("torch")  # the command exports a random-weight rresm_small graph (and times it in torch)
+    pytest.importorskip("torch")  # the torch-fp32 row runs the shipped checkpoint in PyTorch
     out = tmp_path_factory.mktemp("bench") / "bench.json"
-    result = CliRunner().invoke(main, ["--sizes", "64x96,96x128", "--repeats", "2", "--json", str(out)])
+    models = Path(__file__).resolve().parents[1] / "models"
+    result = CliRunner().invoke(main, ["--model", str(models / "rresm_default.onnx"), "--checkpoint",
+                                       str(models / "rresm_default.pt"), "--sizes", "64x96,96x128", "--repeats", "2",
+                                       "--json", str(out)])
     assert result.exit_code == 0, result.output
     return json.loads(out.read_text()), result.output
 
