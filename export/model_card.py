@@ -31,8 +31,9 @@ CHOICES = {
     "mamba2_scan": "exact single-chunk SSD closed form in plain tensor ops instead of the CUDA/Triton kernels "
                    "(identical maths; tested against the step-by-step recurrence).",
     "regression": "`rresm`: full-resolution trilinear upsample + softmax over 192 (release); `rresm_small`: "
-                  "softmax at 1/4 then bilinear upsample of the disparity (16x less memory: 1 GB -> 63 MB of "
-                  "probabilities at 1024x1280).",
+                  "softmax at 1/4, a fixed [1 2 1]/4 blur at 1/4 (removes the period-8 checkerboard of the release's k3 "
+                  "stride-2 ConvTranspose3d), then bilinear upsample of the disparity (16x less memory: 1 GB -> 63 MB "
+                  "of probabilities at 1024x1280).",
     "hfdo": "Haar filters are fixed buffers (release: frozen parameters, hence its 30.6 k count); omega = 0.3.",
     "loss": "each stage supervised on its own output (the release's in-place add put stage 2's loss on the "
             "refined map).",
