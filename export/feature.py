@@ -5,6 +5,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .norm import InstanceNorm
+
 from .mobilenetv4 import MobileNetV4, make_divisible
 
 
@@ -15,11 +17,11 @@ class UpBlock(nn.Module):
         super().__init__()
         cout = cup + cskip
         self.up = nn.Sequential(
-            nn.ConvTranspose2d(cin, cup, 4, 2, 1, bias=False), nn.InstanceNorm2d(cup), nn.LeakyReLU(0.01, inplace=True)
+            nn.ConvTranspose2d(cin, cup, 4, 2, 1, bias=False), InstanceNorm(), nn.LeakyReLU(0.01, inplace=True)
         )
         # Bias-free: the instance norm right after removes any constant offset.
         self.fuse = nn.Sequential(
-            nn.Conv2d(cout, cout, 3, 1, 1, bias=False), nn.InstanceNorm2d(cout), nn.LeakyReLU(0.01, inplace=True)
+            nn.Conv2d(cout, cout, 3, 1, 1, bias=False), InstanceNorm(), nn.LeakyReLU(0.01, inplace=True)
         )
         self.out_channels = cout
 

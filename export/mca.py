@@ -4,6 +4,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .norm import InstanceNorm
+
 from .mamba2 import Mamba2
 
 
@@ -43,7 +45,7 @@ class MCA(nn.Module):
 
     def __init__(self, channels: int, d_state: int = 128, d_conv: int = 4, expand: int = 8) -> None:
         super().__init__()
-        self.norm = nn.InstanceNorm3d(channels)
+        self.norm = InstanceNorm()
         self.proj_d = nn.Linear(channels, channels)
         self.proj_h = nn.Linear(channels, channels)
         self.proj_w = nn.Linear(channels, channels)
