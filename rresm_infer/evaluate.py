@@ -150,6 +150,17 @@ def _metrics_row(report: Mapping[str, DisparityMetrics]) -> dict[str, float | in
     return row
 
 
+def _timed(method: str, predict: Callable[[np.ndarray, np.ndarray], np.ndarray], left: np.ndarray,
+           right: np.ndarray, shape: tuple[int, ...], what: str) -> tuple[np.ndarray, float]:
+    """``predict(left, right)`` and its wall time; a map of another shape than the GT's is an InferenceError."""
+    start = time.perf_counter()
+    out = np.asarray(predict(left, right))
+    seconds = time.perf_counter() - start
+    if out.shape != shape:
+        raise InferenceError(f"{method} returned a {out.shape} map for {what} of size {shape}")
+    return out, seconds
+
+
 def evaluate_pairs(
     samples: Iterable[StereoSample],
     predictors: Mapping[str, Predictor],
@@ -163,13 +174,8 @@ def evaluate_pairs(
     rows: list[Row] = []
     for sample in samples:
         for method, predict in predictors.items():
-            start = time.perf_counter()
-            disparity = np.asarray(predict(sample.left, sample.right))
-            seconds = time.perf_counter() - start
-            if disparity.shape != sample.gt.shape:
-                raise InferenceError(
-                    f"{method} returned a {disparity.shape} map for pair {sample.name} of size {sample.gt.shape}"
-                )
+            disparity, seconds = _timed(method, predict, sample.left, sample.right, sample.gt.shape,
+                                        f"pair {sample.name}")
             report = disparity_report(disparity, sample.gt, sample.nonoccluded, max_disparity)
             rows.append({"pair": sample.name, "method": method, "seconds": seconds,
                          **_metrics_row(report)})
@@ -393,13 +399,8 @@ def evaluate_keyframes(
     rows: list[Row] = []
     for sample in samples:
         for method, predict in predictors_for(sample.calibration).items():
-            start = time.perf_counter()
-            depth = np.asarray(predict(sample.left, sample.right))
-            seconds = time.perf_counter() - start
-            if depth.shape != sample.gt_depth.shape:
-                raise InferenceError(
-                    f"{method} returned a {depth.shape} map for keyframe {sample.name} of size {sample.gt_depth.shape}"
-                )
+            depth, seconds = _timed(method, predict, sample.left, sample.right, sample.gt_depth.shape,
+                                    f"keyframe {sample.name}")
             mae = depth_mae(depth, sample.gt_depth)
             rows.append({"pair": sample.name, "method": method, "seconds": seconds,
                          "depth_mae_mm": math.nan if mae is None else mae,

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +43,32 @@ def _replace_nodes(graph: onnx.GraphProto, nodes: list[onnx.NodeProto], added: l
     graph.node.extend(nodes)
     del graph.initializer[:]
     graph.initializer.extend(keep)
+
+
+Replacement = tuple[list[onnx.NodeProto], list[onnx.TensorProto]]
+
+
+def _rewrite_each(model: onnx.ModelProto, op_type: str,
+                  replace: Callable[[onnx.NodeProto, np.ndarray, dict[str, onnx.TensorProto]], Replacement | None]
+                  ) -> tuple[onnx.ModelProto, int]:
+    """Offer every ``op_type`` node with a constant weight to ``replace``, which returns its (nodes, initializers)
+    or None to keep it; returns (model, number replaced)."""
+    graph = model.graph
+    inits = {t.name: t for t in graph.initializer}
+    new_nodes: list[onnx.NodeProto] = []
+    added: list[onnx.TensorProto] = []
+    count = 0
+    for node in graph.node:
+        w = inits.get(node.input[1]) if node.op_type == op_type and len(node.input) > 1 else None
+        replacement = None if w is None else replace(node, numpy_helper.to_array(w), inits)
+        if replacement is None:
+            new_nodes.append(node)
+            continue
+        new_nodes += replacement[0]
+        added += replacement[1]
+        count += 1
+    _replace_nodes(graph, new_nodes, added)
+    return model, count
 
 
 def _attrs(node: onnx.NodeProto) -> dict:
@@ -225,22 +252,13 @@ def rewrite_conv_transpose(
     2-D ConvTranspose is left alone by default: onnxruntime runs it well enough (a few ms here). ``fused``: see
     ``_subpixel_nodes``.
     """
-    graph = model.graph
-    inits = {t.name: t for t in graph.initializer}
-    new_nodes, added, count = [], [], 0
-    for node in graph.node:
-        w = inits.get(node.input[1]) if node.op_type == "ConvTranspose" and len(node.input) > 1 else None
-        weight = numpy_helper.to_array(w) if w is not None else None
-        if weight is None or weight.ndim - 2 < min_rank or not _decomposable(node, weight):
-            new_nodes.append(node)
-            continue
+    def replace(node: onnx.NodeProto, weight: np.ndarray, inits: dict) -> Replacement | None:
+        if weight.ndim - 2 < min_rank or not _decomposable(node, weight):
+            return None
         bias = node.input[2] if len(node.input) > 2 and node.input[2] else None
-        nodes, extra = _subpixel_nodes(node, weight, bias, f"{node.name or node.output[0]}{SUBPIXEL_MARK}", fused)
-        new_nodes += nodes
-        added += extra
-        count += 1
-    _replace_nodes(graph, new_nodes, added)
-    return model, count
+        return _subpixel_nodes(node, weight, bias, f"{node.name or node.output[0]}{SUBPIXEL_MARK}", fused)
+
+    return _rewrite_each(model, "ConvTranspose", replace)
 
 
 # Name suffix of the tap convolutions written by ``rewrite_narrow_conv3d``: their outputs are partial sums, not
@@ -298,26 +316,16 @@ def rewrite_narrow_conv3d(model: onnx.ModelProto, max_out_channels: int = 8) -> 
     (kd, kh) tap needs a 3x im2col and a GEMM with kd*kh*Cout rows; the Slices and one Sum on Cout-channel maps are
     cheap when Cout is small. Same products, summed in another order (float rounding only).
     """
-    graph = model.graph
-    inits = {t.name: t for t in graph.initializer}
-    new_nodes, added, count = [], [], 0
-    for node in graph.node:
-        w = inits.get(node.input[1]) if node.op_type == "Conv" and len(node.input) > 1 else None
-        weight = numpy_helper.to_array(w) if w is not None else None
-        if weight is None or not _narrow_decomposable(node, weight, max_out_channels):
-            new_nodes.append(node)
-            continue
+    def replace(node: onnx.NodeProto, weight: np.ndarray, inits: dict) -> Replacement | None:
+        if not _narrow_decomposable(node, weight, max_out_channels):
+            return None
         b = inits.get(node.input[2]) if len(node.input) > 2 and node.input[2] else None
         if len(node.input) > 2 and node.input[2] and b is None:  # a computed bias: leave the node alone
-            new_nodes.append(node)
-            continue
+            return None
         bias = None if b is None else numpy_helper.to_array(b)
-        nodes, extra = _narrow_nodes(node, weight, bias, node.name or node.output[0])
-        new_nodes += nodes
-        added += extra
-        count += 1
-    _replace_nodes(graph, new_nodes, added)
-    return model, count
+        return _narrow_nodes(node, weight, bias, node.name or node.output[0])
+
+    return _rewrite_each(model, "Conv", replace)
 
 
 # Name suffixes of the nodes written by ``rewrite_conv3d_depth_concat`` (``rresm_infer.quantize`` quantises the Slices
@@ -338,50 +346,52 @@ def rewrite_conv3d_depth_concat(model: onnx.ModelProto, max_in_channels: int = 1
     the depth taps gives 9 pointers of 3x the channels. In float (im2col + SGEMM) it only adds the copies.
     Only stride 1 and no dilation along D; group 1.
     """
-    graph = model.graph
-    inits = {t.name: t for t in graph.initializer}
-    new_nodes, added, count = [], [], 0
-    for node in graph.node:
-        w = inits.get(node.input[1]) if node.op_type == "Conv" and len(node.input) > 1 else None
-        weight = numpy_helper.to_array(w) if w is not None else None
+    def replace(node: onnx.NodeProto, weight: np.ndarray, inits: dict) -> Replacement | None:
         a = _attrs(node)
-        if (weight is None or weight.ndim != 5 or weight.shape[1] > max_in_channels or weight.shape[2] < 2
+        if (weight.ndim != 5 or weight.shape[1] > max_in_channels or weight.shape[2] < 2
                 or a.get("group", 1) != 1 or a.get("auto_pad", b"NOTSET") not in (b"NOTSET", "NOTSET")
                 or a.get("strides", [1] * 3)[0] != 1 or a.get("dilations", [1] * 3)[0] != 1):
-            new_nodes.append(node)
-            continue
-        cout, cin, kd, kh, kw = weight.shape
-        pads = a.get("pads", [0] * 6)
-        prefix = node.name or node.output[0]
+            return None
+        return _depth_concat_nodes(node, weight, a)
 
-        def c(n: str, v: list[int], prefix: str = prefix) -> str:
-            added.append(numpy_helper.from_array(np.asarray(v, dtype=np.int64), f"{prefix}_{n}"))
-            return f"{prefix}_{n}"
+    return _rewrite_each(model, "Conv", replace)
 
-        x = node.input[0]
-        if pads[0] or pads[3]:
-            xp = f"{prefix}{DEPTH_PAD_SUFFIX}"
-            new_nodes.append(helper.make_node("Pad", [x, c("depth_pads", [0, 0, pads[0], 0, 0, 0, 0, pads[3], 0, 0])], [xp],
-                                              name=xp, mode="constant"))
-            x = xp
-        taps, axis = [], c("tap_axis", [2])
-        for i in range(kd):
-            t = f"{prefix}{DEPTH_TAP_SUFFIX}{i}"
-            end = i - (kd - 1) if i < kd - 1 else _END
-            inputs = [x, c(f"tap{i}_start", [i]), c(f"tap{i}_end", [end]), axis]
-            new_nodes.append(helper.make_node("Slice", inputs, [t], name=t))
-            taps.append(t)
-        cat = f"{prefix}{DEPTH_CONCAT_SUFFIX}"
-        new_nodes.append(helper.make_node("Concat", taps, [cat], name=cat, axis=1))
-        w2 = np.concatenate([weight[:, :, i:i + 1] for i in range(kd)], axis=1)  # [Cout, kd * Cin, 1, kh, kw]
-        added.append(numpy_helper.from_array(w2, f"{prefix}_depth_w"))
-        conv = helper.make_node("Conv", [cat, f"{prefix}_depth_w", *node.input[2:]], list(node.output), name=node.name,
-                                kernel_shape=[1, kh, kw], pads=[0, pads[1], pads[2], 0, pads[4], pads[5]],
-                                strides=[1, *a.get("strides", [1] * 3)[1:]], dilations=[1, *a.get("dilations", [1] * 3)[1:]])
-        new_nodes.append(conv)
-        count += 1
-    _replace_nodes(graph, new_nodes, added)
-    return model, count
+
+def _depth_concat_nodes(node: onnx.NodeProto, weight: np.ndarray, a: dict) -> Replacement:
+    """Pad along D (if padded), kd depth-shifted Slices, their Concat on channels and the (1, kh, kw) Conv."""
+    new_nodes: list[onnx.NodeProto] = []
+    added: list[onnx.TensorProto] = []
+    cout, cin, kd, kh, kw = weight.shape
+    pads = a.get("pads", [0] * 6)
+    prefix = node.name or node.output[0]
+
+    def c(n: str, v: list[int]) -> str:
+        added.append(numpy_helper.from_array(np.asarray(v, dtype=np.int64), f"{prefix}_{n}"))
+        return f"{prefix}_{n}"
+
+    x = node.input[0]
+    if pads[0] or pads[3]:
+        xp = f"{prefix}{DEPTH_PAD_SUFFIX}"
+        new_nodes.append(helper.make_node("Pad", [x, c("depth_pads", [0, 0, pads[0], 0, 0, 0, 0, pads[3], 0, 0])], [xp],
+                                          name=xp, mode="constant"))
+        x = xp
+    taps, axis = [], c("tap_axis", [2])
+    for i in range(kd):
+        t = f"{prefix}{DEPTH_TAP_SUFFIX}{i}"
+        end = i - (kd - 1) if i < kd - 1 else _END
+        inputs = [x, c(f"tap{i}_start", [i]), c(f"tap{i}_end", [end]), axis]
+        new_nodes.append(helper.make_node("Slice", inputs, [t], name=t))
+        taps.append(t)
+    cat = f"{prefix}{DEPTH_CONCAT_SUFFIX}"
+    new_nodes.append(helper.make_node("Concat", taps, [cat], name=cat, axis=1))
+    w2 = np.concatenate([weight[:, :, i:i + 1] for i in range(kd)], axis=1)  # [Cout, kd * Cin, 1, kh, kw]
+    added.append(numpy_helper.from_array(w2, f"{prefix}_depth_w"))
+    new_nodes.append(helper.make_node("Conv", [cat, f"{prefix}_depth_w", *node.input[2:]], list(node.output),
+                                      name=node.name, kernel_shape=[1, kh, kw],
+                                      pads=[0, pads[1], pads[2], 0, pads[4], pads[5]],
+                                      strides=[1, *a.get("strides", [1] * 3)[1:]],
+                                      dilations=[1, *a.get("dilations", [1] * 3)[1:]]))
+    return new_nodes, added
 
 
 def optimize_model(model: onnx.ModelProto, fused_subpixel: bool = False) -> tuple[onnx.ModelProto, dict[str, int]]:

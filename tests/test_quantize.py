@@ -10,6 +10,18 @@ from rresm_infer.quantize import calibration_pairs, quantize_file  # noqa: E402
 from rresm_infer.session import StereoSession  # noqa: E402
 
 
+def _save_stereo_graph(path, name, nodes, initializers):
+    """Save ``nodes`` as a graph with the RRESM contract (inputs left/right, output disparity, metadata)."""
+    spec = lambda n, c: helper.make_tensor_value_info(n, TensorProto.FLOAT, ["N", c, "H", "W"])  # noqa: E731
+    graph = helper.make_graph(nodes, name, [spec("left", 3), spec("right", 3)], [spec("disparity", 1)], initializers)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    for k, v in {"model_name": name, "pad_multiple": "32", "max_disparity": "192", "input_color_order": "RGB",
+                 "input_range": "0..1"}.items():
+        model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
+    onnx.save(model, str(path))
+    return path
+
+
 def _conv_stereo(path):
     """disparity = 10 * sum_c conv(left) - conv(right), a stand-in with the real graph's contract and Conv nodes."""
     rng = np.random.default_rng(0)
@@ -22,14 +34,7 @@ def _conv_stereo(path):
         helper.make_node("Conv", ["r", "w2"], ["disparity"], pads=[1, 1, 1, 1]),
     ]
     w1x = numpy_helper.from_array(np.concatenate([numpy_helper.to_array(w1)] * 2, axis=1), "w1x")
-    spec = lambda n, c: helper.make_tensor_value_info(n, TensorProto.FLOAT, ["N", c, "H", "W"])  # noqa: E731
-    graph = helper.make_graph(nodes, "toy", [spec("left", 3), spec("right", 3)], [spec("disparity", 1)], [w1x, w2])
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    for k, v in {"model_name": "toy", "pad_multiple": "32", "max_disparity": "192", "input_color_order": "RGB",
-                 "input_range": "0..1"}.items():
-        model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
-    onnx.save(model, str(path))
-    return path
+    return _save_stereo_graph(path, "toy", nodes, [w1x, w2])
 
 
 def test_calibration_pairs_are_rgb_unit_range():
@@ -86,14 +91,7 @@ def _conv3d_stereo(path):
         helper.make_node("Shape", ["l1"], ["shape"], name="shape"),
         helper.make_node("Reshape", ["m", "shape"], ["disparity"], name="out"),
     ]
-    spec = lambda n, c: helper.make_tensor_value_info(n, TensorProto.FLOAT, ["N", c, "H", "W"])  # noqa: E731
-    graph = helper.make_graph(nodes, "toy3d", [spec("left", 3), spec("right", 3)], [spec("disparity", 1)], inits)
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    for k, v in {"model_name": "toy3d", "pad_multiple": "32", "max_disparity": "192", "input_color_order": "RGB",
-                 "input_range": "0..1"}.items():
-        model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
-    onnx.save(model, str(path))
-    return path
+    return _save_stereo_graph(path, "toy3d", nodes, inits)
 
 
 def test_rewritten_3d_graph_quantises_with_relus_folded_and_narrow_taps_float(tmp_path):

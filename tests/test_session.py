@@ -244,8 +244,8 @@ def test_io_binding_matches_plain_run(model_factory, monkeypatch):
         bound.run(batch(0, 15, 24), batch(1, 15, 24))
 
 
-def test_io_binding_concurrent_runs_match_serial(model_factory):
-    s = StereoSession(model_factory(a=2.0, b=1.0), intra_op_threads=1, io_binding=True)
+def _check_concurrent_runs_match_serial(s: StereoSession) -> None:
+    """16 threads released together, one pair each: every result equals the serial one."""
     inputs = [(batch(i), batch(100 + i)) for i in range(16)]
     serial = [s.run(l, r) for l, r in inputs]
     results = [None] * len(inputs)
@@ -264,22 +264,12 @@ def test_io_binding_concurrent_runs_match_serial(model_factory):
         np.testing.assert_array_equal(a, b)
 
 
+def test_io_binding_concurrent_runs_match_serial(model_factory):
+    _check_concurrent_runs_match_serial(StereoSession(model_factory(a=2.0, b=1.0), intra_op_threads=1, io_binding=True))
+
+
 def test_concurrent_runs_match_serial(model_factory):
-    s = StereoSession(model_factory(a=2.0, b=1.0), intra_op_threads=1)
-    inputs = [(batch(i), batch(100 + i)) for i in range(16)]
-    serial = [s.run(l, r) for l, r in inputs]
-    results = [None] * len(inputs)
-
-    def work(i):
-        results[i] = s.run(*inputs[i])
-
-    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(inputs))]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    for a, b in zip(serial, results):
-        np.testing.assert_array_equal(a, b)
+    _check_concurrent_runs_match_serial(StereoSession(model_factory(a=2.0, b=1.0), intra_op_threads=1))
 
 
 def write_card(folder, onnx_path, sha=None, size=None):
