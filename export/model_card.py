@@ -42,9 +42,13 @@ CHOICES = {
 }
 
 
-def training_summary(log_csv: Path) -> dict:
+def _log_rows(log_csv: Path) -> list[dict]:
     with open(log_csv, newline="") as f:
-        rows = list(csv.DictReader(f))
+        return list(csv.DictReader(f))
+
+
+def training_summary(log_csv: Path) -> dict:
+    rows = _log_rows(log_csv)
     val = [(int(r["step"]), float(r["val_epe"])) for r in rows if r.get("val_epe")]
     return {
         "steps_logged": len(rows),
@@ -54,8 +58,22 @@ def training_summary(log_csv: Path) -> dict:
     }
 
 
+def validation_curve(log_csv: Path) -> dict:
+    """A run's validation EPE against both steps and step time (cumulative ``sec_per_step``), for comparing configs
+    trained by the same command on the same machine: at equal steps and at equal compute."""
+    rows, seconds, curve = _log_rows(log_csv), 0.0, []
+    for r in rows:
+        seconds += float(r["sec_per_step"])
+        if r.get("val_epe"):
+            curve.append({"step": int(r["step"]), "compute_seconds": round(seconds, 1), "val_epe_px": float(r["val_epe"])})
+    times = sorted(float(r["sec_per_step"]) for r in rows)
+    return {"steps_logged": len(rows), "median_sec_per_step": times[len(times) // 2] if times else None,
+            "validation": curve}
+
+
 def build_card(ckpt_path: Path, onnx_path: Path, log_csv: Path | None, evals: dict[str, Path], note: str,
-               reproduce: dict[str, str] | None = None, wall_seconds: float | None = None) -> dict:
+               reproduce: dict[str, str] | None = None, wall_seconds: float | None = None,
+               compare: dict[str, Path] | None = None) -> dict:
     ckpt = load_checkpoint(ckpt_path)
     config = RRESMConfig.from_dict(ckpt["config"])
     model = RRESM(config)
@@ -78,6 +96,9 @@ def build_card(ckpt_path: Path, onnx_path: Path, log_csv: Path | None, evals: di
         },
         "files": {p.name: {"sha256": file_sha256(p), "bytes": p.stat().st_size} for p in (onnx_path, ckpt_path)},
         "metrics": {name: json.loads(Path(path).read_text()) for name, path in evals.items()},
+        # Which config ships: the other configs' runs under the same command, beside this one's curve.
+        "config_comparison": {name: validation_curve(path) for name, path in {
+            **({config.name: log_csv} if log_csv and compare else {}), **(compare or {})}.items()},
         "reproduce": reproduce or {},
         "paper_vs_release": CHOICES,
         "note": note,
@@ -93,12 +114,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--eval", action="append", default=[], help="name=path/to/summary.json (rresm-eval output)")
     p.add_argument("--reproduce", action="append", default=[], help="name=command that reproduces a metric or file")
     p.add_argument("--wall-seconds", type=float, default=None, help="training wall time, measured by the caller")
+    p.add_argument("--compare", action="append", default=[],
+                   help="config=path/to/log.csv of another config trained by the same command (which config ships)")
     p.add_argument("--note", default="")
     p.add_argument("--out", required=True, type=Path)
     args = p.parse_args(argv)
     evals = dict(e.split("=", 1) for e in args.eval)
     card = build_card(args.checkpoint, args.onnx, args.log, {k: Path(v) for k, v in evals.items()}, args.note,
-                      dict(r.split("=", 1) for r in args.reproduce), args.wall_seconds)
+                      dict(r.split("=", 1) for r in args.reproduce), args.wall_seconds,
+                      {k: Path(v) for k, v in (c.split("=", 1) for c in args.compare)})
     args.out.write_text(json.dumps(card, indent=2) + "\n")
     print(f"wrote {args.out}")
 

@@ -34,12 +34,30 @@ import numpy as np
 import onnx
 
 
+# The SCARED camera the generator models: f ~ 1035 px at 1280 px wide.
+SCARED_FOCAL_PX, SCARED_WIDTH_PX = 1035.0, 1280
+
+
+# --calibration choices: onnxruntime's CalibrationMethod and its extra options.
+CALIBRATIONS: dict[str, tuple[str, dict]] = {
+    "minmax": ("MinMax", {}),
+    "moving-average": ("MinMax", {"CalibMovingAverage": True}),
+    "percentile": ("Percentile", {"CalibPercentile": 99.999}),
+    "entropy": ("Entropy", {}),
+}
+
+
 def calibration_pairs(count: int, height: int, width: int, seed: int = 1000) -> Iterator[dict[str, np.ndarray]]:
-    """Graph feeds for ``count`` synthetic scenes (seeds ``seed`` ...), RGB in [0, 1], 1 x 3 x H x W."""
+    """Graph feeds for ``count`` synthetic scenes (seeds ``seed`` ...), RGB in [0, 1], 1 x 3 x H x W.
+
+    The focal length scales with the width, as when a SCARED frame is resized to it: the disparities (and with them
+    the cost volume's and the regression's activations) then span the range a real frame of that size gives.
+    """
     from export.synthetic import render_pair  # repo-only helper; the installed SDK never needs it
 
+    focal = SCARED_FOCAL_PX * width / SCARED_WIDTH_PX
     for i in range(count):
-        pair = render_pair(seed + i, height, width)
+        pair = render_pair(seed + i, height, width, focal_px=focal)
         yield {
             name: np.ascontiguousarray(np.transpose(img, (2, 0, 1))[None], dtype=np.float32) / np.float32(255.0)
             for name, img in (("left", pair.left), ("right", pair.right))
@@ -65,6 +83,7 @@ def quantize_file(
     min_out_channels: int = 8,
     depth_concat_max_in: int = 16,
     keep_float: tuple[str, ...] = (),
+    calibration: str = "minmax",
 ) -> None:
     """Write the int8 QDQ version of ``src`` to ``dst``, calibrated on ``pairs`` synthetic pairs of ``size`` (h, w).
 
@@ -80,6 +99,10 @@ def quantize_file(
     3-D Convs with <= ``depth_concat_max_in`` input channels (0: none) are first rewritten as a depth-tap Concat and
     a (1, kh, kw) Conv (``rresm_infer.optimize.rewrite_conv3d_depth_concat``), the Slices and Concat quantised too.
     Convs whose name contains one of ``keep_float`` stay float (for sensitivity studies).
+
+    ``calibration`` picks how activation ranges come out of the calibration pairs: ``minmax`` (over all of them),
+    ``moving-average`` (the mean of each pair's min and of its max: onnxruntime's CalibMovingAverage), ``percentile`` (99.999 %) or
+    ``entropy``.
     """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -87,6 +110,10 @@ def quantize_file(
     from .optimize import (DEPTH_CONCAT_SUFFIX, DEPTH_TAP_SUFFIX, SUBPIXEL_MARK, optimize_model,
                            rewrite_conv3d_depth_concat)
 
+    if calibration not in CALIBRATIONS:
+        raise ValueError(f"unknown calibration {calibration!r}; known: {', '.join(CALIBRATIONS)}")
+    method_name, calib_options = CALIBRATIONS[calibration]
+    method = getattr(CalibrationMethod, method_name)
     feeds = list(calibration_pairs(pairs, *size))
     with tempfile.TemporaryDirectory() as tmp:
         # Shape inference and the basic fusions first (Conv+BN folded), as onnxruntime recommends: ranges are then
@@ -118,8 +145,9 @@ def quantize_file(
         quantize_static(
             str(pre), str(dst), _Reader(feeds),
             quant_format=QuantFormat.QDQ, op_types_to_quantize=sorted({*op_types, *moved}), per_channel=True,
-            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax,
-            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True}, nodes_to_exclude=kept_float,
+            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, calibrate_method=method,
+            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True, **calib_options},
+            nodes_to_exclude=kept_float,
             nodes_to_quantize=chosen,
         )
     model = onnx.load(str(dst))
@@ -128,7 +156,7 @@ def quantize_file(
     source = {p.key: p.value for p in onnx.load(str(src), load_external_data=False).metadata_props}
     del model.metadata_props[:]
     for key, value in {**source, "precision": "int8-qdq", "quantized_ops": ",".join(op_types),
-                       "calibration": f"{pairs} synthetic pairs {size[0]}x{size[1]}",
+                       "calibration": f"{calibration}, {pairs} synthetic pairs {size[0]}x{size[1]}",
                        "float_convs": str(len(kept_float)),
                        "depth_stacked_convs": f"{stacked} ({stacked_uint8} on uint8)"}.items():
         model.metadata_props.append(onnx.StringStringEntryProto(key=key, value=value))
@@ -286,6 +314,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--min-out-channels", type=int, default=8, help="Convs with fewer outputs stay float (default 8)")
     p.add_argument("--depth-concat-max-in", type=int, default=16,
                    help="3-D Convs with at most this many inputs get their depth taps stacked on channels (0: none)")
+    p.add_argument("--calibration", default="minmax", choices=sorted(CALIBRATIONS),
+                   help="how activation ranges are taken from the calibration pairs (default minmax)")
     p.add_argument("--keep-float", default="", help="comma-separated name fragments of Convs to keep float")
     p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     p.add_argument("--compare-only", action="store_true", help="do not quantise; compare DST against SRC")
@@ -293,7 +323,7 @@ def main(argv: list[str] | None = None) -> None:
     if not args.compare_only:
         h, w = (int(v) for v in args.size.lower().split("x"))
         quantize_file(args.src, args.dst, args.pairs, (h, w), tuple(args.ops.split(",")), args.min_out_channels,
-                      args.depth_concat_max_in, tuple(k for k in args.keep_float.split(",") if k))
+                      args.depth_concat_max_in, tuple(k for k in args.keep_float.split(",") if k), args.calibration)
         print(f"wrote {args.dst}")
     rows = disparity_change(args.src, args.dst, args.data)
     if not rows:

@@ -110,3 +110,17 @@ def test_model_card_is_what_the_runtime_verifies(exported, tmp_path):
     card_path.write_text(json.dumps(card))
     with pytest.raises(ModelError, match="does not match"):
         verify_against_card(onnx_path, card_path)
+
+
+def test_validation_curve_adds_up_step_time(tmp_path):
+    """The config comparison puts each validation point at its cumulative step time (a hand-made log)."""
+    from export.model_card import validation_curve
+
+    log = tmp_path / "log.csv"
+    rows = ["step,loss,loss_pred0,loss_pred1,loss_refined,lr,sec_per_step,val_epe"]
+    rows += [f"{s},1,1,1,1,0.001,{0.5 * s},{'' if s % 2 else 10.0 / s}" for s in range(1, 6)]
+    log.write_text("\n".join(rows) + "\n")
+    curve = validation_curve(log)
+    assert curve["steps_logged"] == 5 and curve["median_sec_per_step"] == 1.5
+    assert curve["validation"] == [{"step": 2, "compute_seconds": 1.5, "val_epe_px": 5.0},
+                                   {"step": 4, "compute_seconds": 5.0, "val_epe_px": 2.5}]

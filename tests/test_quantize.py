@@ -45,6 +45,21 @@ def test_calibration_pairs_are_rgb_unit_range():
         assert 0 <= f["left"].min() and f["left"].max() <= 1 and f["left"].std() > 0.01
 
 
+def test_calibration_pairs_scale_the_camera_with_the_size():
+    """A 48 px wide calibration pair is a SCARED frame (f 1035 px at 1280) resized: f = 1035 * 48 / 1280 px, so
+    its disparities span what a real frame of that size gives (at f = 1035 they would be ~27x too large)."""
+    from export.synthetic import render_pair
+
+    feeds = next(calibration_pairs(1, 32, 48, seed=11))
+    scaled = render_pair(11, 32, 48, focal_px=1035.0 * 48 / 1280)
+    unscaled = render_pair(11, 32, 48)
+    expected = np.transpose(scaled.right, (2, 0, 1))[None].astype(np.float32) / np.float32(255.0)
+    np.testing.assert_array_equal(feeds["right"], expected)
+    assert not np.array_equal(scaled.right, unscaled.right)
+    # A real 48 px frame sees disparities of a few px; f = 1035 px would put them beyond the image width.
+    assert scaled.disparity_left.max() < 48 / 4 and unscaled.disparity_left.max() > 48
+
+
 def test_quantized_graph_keeps_contract_and_is_close(tmp_path):
     src = _conv_stereo(tmp_path / "fp32.onnx")
     dst = tmp_path / "int8.onnx"
@@ -122,3 +137,13 @@ def test_rewritten_3d_graph_quantises_with_relus_folded_and_narrow_taps_float(tm
     got = StereoSession(dst, providers="cpu").run(feeds["left"], feeds["right"])
     assert got.shape == ref.shape
     assert np.abs(got - ref).mean() <= 0.05 * np.abs(ref).mean() + 1e-3
+
+
+def test_calibration_method_is_recorded_and_checked(tmp_path):
+    src = _conv_stereo(tmp_path / "fp32.onnx")
+    dst = tmp_path / "int8.onnx"
+    quantize_file(src, dst, pairs=2, size=(64, 96), calibration="moving-average")
+    meta = {p.key: p.value for p in onnx.load(str(dst)).metadata_props}
+    assert meta["calibration"] == "moving-average, 2 synthetic pairs 64x96"
+    with pytest.raises(ValueError, match="unknown calibration 'kl'"):
+        quantize_file(src, tmp_path / "x.onnx", pairs=1, size=(64, 96), calibration="kl")
