@@ -169,8 +169,11 @@ def train(args: argparse.Namespace) -> Path:
     bf16 = args.bf16 == "on" or (args.bf16 == "auto" and device.type == "cpu" and bf16_autocast_helps())
     train_set = build_dataset(args.data, crop=crop, seed=args.seed, train=True)
     val_set = build_dataset(args.val, crop=crop, seed=args.seed, train=False) if args.val and rank == 0 else None
-    sampler = DistributedSampler(train_set, num_replicas=world, rank=rank, seed=args.seed) if distributed else None
-    generator = torch.Generator().manual_seed(args.seed)
+    # The data order's seed moves with the start step: a resumed run draws new samples instead of replaying the
+    # first ones of the original order, and is still deterministic for (seed, checkpoint).
+    order_seed = args.seed + start_step
+    sampler = DistributedSampler(train_set, num_replicas=world, rank=rank, seed=order_seed) if distributed else None
+    generator = torch.Generator().manual_seed(order_seed)
     loader = DataLoader(
         train_set, batch_size=args.batch, shuffle=sampler is None, sampler=sampler, num_workers=args.workers,
         drop_last=True, generator=generator, persistent_workers=args.workers > 0,

@@ -5,7 +5,8 @@
 Paths (rows), each through the same SDK pipeline (rectify -> pre-process -> inference -> depth):
   ort-fp32          the model on onnxruntime's CPU provider, intra-op threads = physical cores
   ort-fp32-opt      the same weights after ``rresm_infer.optimize`` (sub-pixel ConvTranspose, narrow-Conv taps)
-  ort-int8          a model written by ``rresm_infer.quantize`` (only with --int8; never chosen silently)
+  ort-int8          a model written by ``rresm_infer.quantize`` (only with --int8; never chosen silently; several
+                    --int8 files give one row each, ``ort-int8:<file stem>``)
   torch-fp32        PyTorch eager on the same weights (only where torch imports and the weights are known:
                     --checkpoint, or the random-weight graph this command exports itself when no model exists)
   sgbm              OpenCV StereoSGBM 3-way, 192 disparities (classical reference; no network pre-processing)
@@ -272,15 +273,17 @@ def summary(values: list[float]) -> dict[str, float]:
 # ---------------------------------------------------------------------------------------------------- rows
 
 
-def available_rows(model: Path, checkpoint: Path | None, int8: Path | None, workdir: Path, threads: int) -> list[RowSpec]:
+def available_rows(model: Path, checkpoint: Path | None, int8: tuple[Path, ...], workdir: Path,
+                   threads: int) -> list[RowSpec]:
     from .optimize import optimize_file
 
     rows = [RowSpec("ort-fp32", "onnx", str(model), threads=threads)]
     subpixel = workdir / f"{model.stem}.opt.onnx"
     if optimize_file(model, subpixel):
         rows.append(RowSpec("ort-fp32-opt", "onnx", str(subpixel), threads=threads))
-    if int8 is not None:
-        rows.append(RowSpec("ort-int8", "onnx", str(int8), threads=threads))
+    for path in int8:  # several int8 variants (e.g. with more layers kept float) each get their own row
+        name = "ort-int8" if len(int8) == 1 else f"ort-int8:{path.stem}"
+        rows.append(RowSpec(name, "onnx", str(path), threads=threads))
     if checkpoint is not None and _torch_version() is not None:
         rows.append(RowSpec("torch-fp32", "torch", str(model), str(checkpoint), threads=threads))
     rows.append(RowSpec("sgbm", "sgbm"))
@@ -391,8 +394,9 @@ def _size(text: str) -> tuple[tuple[int, int], ...]:
               help="ONNX model (default: the installed default model, else a random-weight --config graph).")
 @click.option("--checkpoint", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="The .pt the model was exported from: enables the torch-fp32 row.")
-@click.option("--int8", "int8", type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="An int8 model from rresm_infer.quantize: adds the ort-int8 row.")
+@click.option("--int8", "int8", type=click.Path(exists=True, dir_okay=False, path_type=Path), multiple=True,
+              help="An int8 model from rresm_infer.quantize: adds the ort-int8 row (repeatable: one row per file, "
+                   "named after it).")
 @click.option("--config", default="rresm_small", show_default=True, help="Config of the random-weight graph.")
 @click.option("--sizes", callback=lambda c, p, v: _size(v) if v else None, help="HxW[,HxW...] (default 512x640,1024x1280).")
 @click.option("--repeats", type=int, default=None, help="Timed pairs per row and size (default 7, quick 3).")

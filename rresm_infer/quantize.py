@@ -47,6 +47,22 @@ CALIBRATIONS: dict[str, tuple[str, dict]] = {
 }
 
 
+# --keep-float presets: name fragments of Convs that stay float. "high-res-features": the feature net's stem, its
+# 1/4 and 1/8 stages and its decoder (whose output is what the correlation multiplies); quantising them is most of
+# the int8 graph's disparity change on the real pairs (per-part study in the README), keeping them float costs the
+# least time of the parts that matter.
+KEEP_FLOAT_PRESETS: dict[str, tuple[str, ...]] = {
+    "high-res-features": ("/model/feature/encoder/conv_stem", "/model/feature/encoder/blocks.0",
+                          "/model/feature/encoder/blocks.1", "/model/feature/up", "/model/feature/out_proj"),
+}
+
+
+def keep_float_fragments(text: str) -> tuple[str, ...]:
+    """``--keep-float``: comma-separated preset names (``KEEP_FLOAT_PRESETS``) and Conv name fragments."""
+    items = [k for k in text.split(",") if k]
+    return tuple(f for k in items for f in KEEP_FLOAT_PRESETS.get(k, (k,)))
+
+
 def calibration_pairs(count: int, height: int, width: int, seed: int = 1000) -> Iterator[dict[str, np.ndarray]]:
     """Graph feeds for ``count`` synthetic scenes (seeds ``seed`` ...), RGB in [0, 1], 1 x 3 x H x W.
 
@@ -157,7 +173,7 @@ def quantize_file(
     del model.metadata_props[:]
     for key, value in {**source, "precision": "int8-qdq", "quantized_ops": ",".join(op_types),
                        "calibration": f"{calibration}, {pairs} synthetic pairs {size[0]}x{size[1]}",
-                       "float_convs": str(len(kept_float)),
+                       "float_convs": str(len(kept_float)), "keep_float": ",".join(keep_float),
                        "depth_stacked_convs": f"{stacked} ({stacked_uint8} on uint8)"}.items():
         model.metadata_props.append(onnx.StringStringEntryProto(key=key, value=value))
     onnx.save(model, str(dst))
@@ -316,14 +332,17 @@ def main(argv: list[str] | None = None) -> None:
                    help="3-D Convs with at most this many inputs get their depth taps stacked on channels (0: none)")
     p.add_argument("--calibration", default="minmax", choices=sorted(CALIBRATIONS),
                    help="how activation ranges are taken from the calibration pairs (default minmax)")
-    p.add_argument("--keep-float", default="", help="comma-separated name fragments of Convs to keep float")
+    p.add_argument("--keep-float", default="",
+                   help="comma-separated name fragments of Convs to keep float, or a preset: "
+                        + ", ".join(KEEP_FLOAT_PRESETS))
     p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     p.add_argument("--compare-only", action="store_true", help="do not quantise; compare DST against SRC")
     args = p.parse_args(argv)
     if not args.compare_only:
         h, w = (int(v) for v in args.size.lower().split("x"))
         quantize_file(args.src, args.dst, args.pairs, (h, w), tuple(args.ops.split(",")), args.min_out_channels,
-                      args.depth_concat_max_in, tuple(k for k in args.keep_float.split(",") if k), args.calibration)
+                      args.depth_concat_max_in, keep_float_fragments(args.keep_float),
+                      args.calibration)
         print(f"wrote {args.dst}")
     rows = disparity_change(args.src, args.dst, args.data)
     if not rows:

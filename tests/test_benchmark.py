@@ -71,3 +71,15 @@ def test_flops_of_a_known_graph(tmp_path):
     assert result["by_op"]["Conv"] == 2 * 8 * 10 * 16 * 27
     assert result["by_op"]["MatMul"] == 2 * 8 * 10 * 4 * 16
     assert result["unresolved"] == []
+
+
+def test_each_int8_file_gets_its_own_row(tmp_path):
+    from rresm_infer.benchmark import available_rows
+
+    model = Path(__file__).resolve().parents[1] / "models" / "rresm_default.onnx"
+    a, b = tmp_path / "int8.onnx", tmp_path / "int8-ff.onnx"
+    one = [r.name for r in available_rows(model, None, (a,), tmp_path, 1)]
+    two = {r.name: r for r in available_rows(model, None, (a, b), tmp_path, 1)}
+    assert one == ["ort-fp32", "ort-fp32-opt", "ort-int8", "sgbm"]
+    assert [n for n in two if n.startswith("ort-int8")] == ["ort-int8:int8", "ort-int8:int8-ff"]
+    assert two["ort-int8:int8-ff"].model == str(b)

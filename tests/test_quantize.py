@@ -1,4 +1,6 @@
 """int8 QDQ quantiser on a small conv stereo graph: contract kept, metadata marks the precision, outputs close."""
+from pathlib import Path
+
 import numpy as np
 import onnx
 import onnxruntime as ort
@@ -147,3 +149,17 @@ def test_calibration_method_is_recorded_and_checked(tmp_path):
     assert meta["calibration"] == "moving-average, 2 synthetic pairs 64x96"
     with pytest.raises(ValueError, match="unknown calibration 'kl'"):
         quantize_file(src, tmp_path / "x.onnx", pairs=1, size=(64, 96), calibration="kl")
+
+
+def test_keep_float_presets_name_real_convs():
+    """Each preset fragment matches Convs of the shipped graph (a renamed layer would silently quantise them)."""
+    from rresm_infer.quantize import KEEP_FLOAT_PRESETS, keep_float_fragments
+
+    assert keep_float_fragments("high-res-features,/model/hfdo") == (*KEEP_FLOAT_PRESETS["high-res-features"], "/model/hfdo")
+    assert keep_float_fragments("") == ()
+    model = Path(__file__).resolve().parents[1] / "models" / "rresm_default.onnx"
+    if not model.is_file():
+        pytest.skip("no shipped model")
+    convs = [n.name for n in onnx.load(str(model), load_external_data=False).graph.node if n.op_type == "Conv"]
+    for fragment in KEEP_FLOAT_PRESETS["high-res-features"]:
+        assert any(fragment in name for name in convs), fragment

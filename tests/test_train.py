@@ -79,3 +79,35 @@ def test_ddp_two_cpu_processes_keep_weights_equal(tmp_path):
     ckpt = load_checkpoint(tmp_path / "model.pt")
     assert ckpt["step"] == 2 and ckpt["batch"] == 2
     assert ckpt["replica_max_abs_diff"] == 0.0
+
+
+def test_resumed_run_draws_new_samples(tmp_path, monkeypatch):
+    """A resumed run continues the data stream: it must not replay the samples the run started with."""
+    import export.datasets as datasets
+
+    seen: list[int] = []
+    build = datasets.build_dataset
+
+    class Recording(torch.utils.data.Dataset):
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __len__(self):
+            return len(self.inner)
+
+        def __getitem__(self, i):
+            seen.append(int(i))
+            return self.inner[i]
+
+    monkeypatch.setattr(datasets, "build_dataset",
+                        lambda spec, **kw: Recording(build(spec, **kw)) if kw.get("train") else build(spec, **kw))
+    # 1000 samples (rendered on demand): with 8, seeds 0 and 2 happen to start alike.
+    args = lambda out, steps: [("synthetic:1000" if a == "synthetic:8" else a) for a in _train_args(out, steps)]  # noqa: E731
+    train_main(args(tmp_path / "a", 2))
+    first = seen[:2]  # the loop fetches one batch more than it trains on before it stops
+    seen.clear()
+    train_main(args(tmp_path / "a", 4) + ["--resume", str(tmp_path / "a" / "latest.pt")])
+    assert len(first) == 2 and seen[:2] != first
+    seen.clear()
+    train_main(args(tmp_path / "b", 2))
+    assert seen[:2] == first  # and the order is still deterministic for a seed
