@@ -9,6 +9,18 @@ from .norm import InstanceNorm
 from .mamba2 import Mamba2
 
 
+def axis_maxima(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Max of a [N, C, D, H, W] volume over the two other axes, per axis: ([N, C, D], [N, C, H], [N, C, W]).
+
+    The same numbers as ``x.amax(dim=(3, 4))`` etc. (a max is exact in any order), reduced one axis at a time and
+    sharing the max over W: two passes over the volume instead of three, and no multi-axis ReduceMax, which
+    onnxruntime runs through slow generic paths (over (D, W) 25 ms, over (D, H) up to 139 ms in the int8 graph,
+    against 15 ms one axis at a time, on a 16 x 48 x 64 x 80 volume).
+    """
+    m_dh = x.amax(dim=4)  # [N, C, D, H]
+    return m_dh.amax(dim=3), m_dh.amax(dim=2), x.amax(dim=3).amax(dim=2)
+
+
 class Mamba2Block(nn.Module):
     """The release's block around the mixer: LayerNorm -> Mamba2 -> + residual -> LayerNorm -> Linear."""
 
@@ -54,9 +66,10 @@ class MCA(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.norm(x)  # [N, C, D, H, W]
         d, h, w = x.shape[2:]
-        z_d = self.proj_d(x.amax(dim=(3, 4)).transpose(1, 2))  # Eq. 2, [N, D, C]
-        z_h = self.proj_h(x.amax(dim=(2, 4)).transpose(1, 2))  # [N, H, C]
-        z_w = self.proj_w(x.amax(dim=(2, 3)).transpose(1, 2))  # [N, W, C]
+        m_d, m_h, m_w = axis_maxima(x)
+        z_d = self.proj_d(m_d.transpose(1, 2))  # Eq. 2, [N, D, C]
+        z_h = self.proj_h(m_h.transpose(1, 2))  # [N, H, C]
+        z_w = self.proj_w(m_w.transpose(1, 2))  # [N, W, C]
         tokens = torch.cat([z_d, z_h, z_w], 1)  # Eq. 3, [N, D + H + W, C]
         a = torch.sigmoid(self.mamba(tokens))  # Eq. 4
         a_d, a_h, a_w = (torch.sigmoid(t).transpose(1, 2) for t in torch.split(a, [d, h, w], 1))  # [N, C, n] each

@@ -16,9 +16,9 @@ depth-tap stacking and the sub-pixel interleave); the cost volume, the Mamba2 sc
 normalisations stay float, because their dynamic ranges (products of features, exp of cumulated decays, softmax
 logits) do not survive 8 bits. Weights are per-channel symmetric int8, activations uint8 with MinMax ranges over the
 calibration pairs (U8S8 is the pairing MLAS's VNNI/AMX kernels take; percentile ranges cost accuracy here, entropy
-gave MinMax's). Convs with fewer than 8 outputs stay float, and any named in ``--keep-float``. 3-D Convs with <= 16
-input channels get their depth taps stacked on channels first (``rresm_infer.optimize.rewrite_conv3d_depth_concat``):
-MLAS's int8 kernel runs them 2-3x faster that way.
+gave MinMax's). Convs with fewer than 8 outputs stay float, and any named in ``--keep-float`` (or by a preset of
+``KEEP_FLOAT_PRESETS``). 3-D Convs with <= 16 input channels get their depth taps stacked on channels first
+(``rresm_infer.optimize.rewrite_conv3d_depth_concat``): MLAS's int8 kernel runs them 2-3x faster that way.
 
 Calibration pairs come from ``export.synthetic.render_pair`` (numpy/OpenCV only, no torch) and are fed as the graph
 expects: RGB / 255, N x 3 x H x W float32.

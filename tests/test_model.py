@@ -74,6 +74,28 @@ def test_mca_shapes_and_reweighting():
     assert ((ratio > 0) & (ratio < 1)).all()
 
 
+def test_mca_axis_maxima_exact_and_one_axis_per_reduce(tmp_path):
+    """The descriptors are exactly the two-axis maxima of Eq. 2, and the exported graph reduces one axis at a time
+    (onnxruntime's multi-axis ReduceMax took up to 9x longer)."""
+    import warnings
+
+    import onnx
+
+    from export.mca import axis_maxima
+
+    x = torch.randn(2, 4, 6, 5, 7)
+    m_d, m_h, m_w = axis_maxima(x)
+    assert torch.equal(m_d, x.amax(dim=(3, 4))) and torch.equal(m_h, x.amax(dim=(2, 4)))
+    assert torch.equal(m_w, x.amax(dim=(2, 3)))
+    path = tmp_path / "mca.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notices
+        torch.onnx.export(MCA(4, d_state=8, expand=2).eval(), (x,), str(path), opset_version=17, dynamo=False)
+    reduces = [n for n in onnx.load(str(path)).graph.node if n.op_type == "ReduceMax"]
+    axes = [list(next(a.ints for a in n.attribute if a.name == "axes")) for n in reduces]
+    assert len(reduces) == 5 and all(len(a) == 1 for a in axes), axes
+
+
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_forward_shapes_train_and_eval(name):
     torch.manual_seed(0)
