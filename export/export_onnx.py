@@ -6,8 +6,11 @@ The graph's contract, which the runtime relies on:
   inputs  ``left``, ``right``: float32 [N, 3, H, W], RGB in [0, 1]; N, H, W dynamic, H and W multiples of pad_multiple
   output  ``disparity``: float32 [N, 1, H, W], pixels, left view, at input resolution
   ``metadata_props``: model_name, model_version, config, config_json, max_disparity, pad_multiple, input_color_order,
-  input_range, source_checkpoint_sha256, training_data, training_steps
-Only the standard ONNX domain, no Loop / Scan / If, opset 17.
+  input_range, source_checkpoint_sha256, training_data, training_steps, graph_rewrites
+Only the standard ONNX domain, no Loop / Scan / If, opset 17. The traced graph goes through
+``rresm_infer.optimize`` before it is written (ConvTranspose3d as a sub-pixel Conv, the 16 -> 1 head conv as tap
+convolutions: onnxruntime's CPU provider ran the plain trace 1.1-1.2x slower), so ``--verify`` checks the graph that
+ships.
 """
 from __future__ import annotations
 
@@ -19,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import onnx
 import torch
+
+from rresm_infer.optimize import optimize_model
 
 from .rresm import RRESM
 from .train import build_model, file_sha256, load_checkpoint
@@ -45,7 +50,8 @@ def deployed_parameter_count(model: RRESM) -> int:
 
 
 def export_model(model: RRESM, path: str | Path, metadata: dict[str, str], sample_size: tuple[int, int] | None = None) -> onnx.ModelProto:
-    """Trace ``model`` to ``path`` with dynamic N, H, W; then add metadata and check the contract."""
+    """Trace ``model`` to ``path`` with dynamic N, H, W; then add metadata, apply ``rresm_infer.optimize``'s rewrites
+    (the same numbers, computed the way onnxruntime's CPU provider runs fastest) and check the contract."""
     path = Path(path)
     multiple = model.config.pad_multiple
     h, w = sample_size or (2 * multiple, 7 * multiple)
@@ -62,6 +68,7 @@ def export_model(model: RRESM, path: str | Path, metadata: dict[str, str], sampl
     tmp.unlink()
     for key, value in metadata.items():
         graph.metadata_props.append(onnx.StringStringEntryProto(key=key, value=str(value)))
+    graph, _ = optimize_model(graph)
     check_graph(graph)
     tmp_final = path.with_suffix(".part")
     onnx.save(graph, str(tmp_final))

@@ -64,13 +64,21 @@ class MCA(nn.Module):
         self.mamba = BiMamba2(channels, d_state, d_conv, expand)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.norm(x)  # [N, C, D, H, W]
+        # The normalised volume is centred * scale; it is never written. Its maxima are those of centred, scaled
+        # afterwards (a positive per-channel factor commutes with max, exactly in floating point too, as rounding
+        # is monotonic), and the scale joins a_D in the output product: on the full-resolution volume that is
+        # three passes fewer.
+        centred, scale = self.norm.centred_and_scale(x)  # [N, C, D, H, W], [N, C, 1, 1, 1]
+        scale = scale[..., 0, 0]  # [N, C, 1]
         d, h, w = x.shape[2:]
-        m_d, m_h, m_w = axis_maxima(x)
+        m_d, m_h, m_w = (m * scale for m in axis_maxima(centred))
         z_d = self.proj_d(m_d.transpose(1, 2))  # Eq. 2, [N, D, C]
         z_h = self.proj_h(m_h.transpose(1, 2))  # [N, H, C]
         z_w = self.proj_w(m_w.transpose(1, 2))  # [N, W, C]
         tokens = torch.cat([z_d, z_h, z_w], 1)  # Eq. 3, [N, D + H + W, C]
         a = torch.sigmoid(self.mamba(tokens))  # Eq. 4
         a_d, a_h, a_w = (torch.sigmoid(t).transpose(1, 2) for t in torch.split(a, [d, h, w], 1))  # [N, C, n] each
-        return x * a_d[..., :, None, None] * a_h[..., None, :, None] * a_w[..., None, None, :]  # Eq. 5
+        # Eq. 5, normed x * a_D * a_H * a_W, as centred * (scale a_D) * (a_H a_W): the small factors multiplied
+        # first, two passes over the volume instead of four.
+        a_hw = a_h[..., :, None] * a_w[..., None, :]  # [N, C, H, W]
+        return centred * (scale * a_d)[..., None, None] * a_hw[:, :, None]  # [N, C, D, H, W]

@@ -20,8 +20,18 @@ class InstanceNorm(nn.Module):
         self.eps = eps
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        centred, scale = self.centred_and_scale(x)
+        return centred * scale
+
+    def centred_and_scale(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(x - mean [N, C, ...], 1 / sqrt(var + eps) [N, C, 1, ..., 1]): the normalised input is their product, which
+        a caller that multiplies by more factors anyway (MCA) can fold into its own product, one pass fewer."""
         centred = x - _mean(x)  # [N, C, ...]
-        return centred * torch.rsqrt(_mean(centred * centred) + self.eps)
+        # The squares summed inside the reduction over the last axis (ReduceL2 in the graph, then squared on the
+        # reduced tensor): the squared volume is never written, one pass over it fewer.
+        w = x.shape[-1]
+        squares = torch.linalg.vector_norm(centred, 2, dim=-1, keepdim=True).square() / w  # [N, C, ..., 1]
+        return centred, torch.rsqrt(_mean(squares) + self.eps)
 
 
 def _mean(x: torch.Tensor) -> torch.Tensor:

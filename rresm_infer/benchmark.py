@@ -4,7 +4,8 @@
 
 Paths (rows), each through the same SDK pipeline (rectify -> pre-process -> inference -> depth):
   ort-fp32          the model on onnxruntime's CPU provider, intra-op threads = physical cores
-  ort-fp32-opt      the same weights after ``rresm_infer.optimize`` (sub-pixel ConvTranspose, narrow-Conv taps)
+  ort-fp32-opt      the same weights after ``rresm_infer.optimize``, only where that rewrites something: the export
+                    applies it, so a current model has no such row (it is for graphs exported before)
   ort-int8          a model written by ``rresm_infer.quantize`` (only with --int8; never chosen silently; several
                     --int8 files give one row each, ``ort-int8:<file stem>``)
   torch-fp32        PyTorch eager on the same weights (only where torch imports and the weights are known:

@@ -2,7 +2,10 @@
 
 FLOPs = 2 x multiply-adds of Conv, ConvTranspose, MatMul and Gemm: the ops that hold essentially all arithmetic
 of a convolutional stereo network; element-wise ops, normalisations and softmax are not counted (the usual
-convention, which makes "achieved GFLOP/s" comparable with a matmul's).
+convention, which makes "achieved GFLOP/s" comparable with a matmul's). A Conv or ConvTranspose with a constant
+weight is counted by its nonzero weights: the same as the dense count for a trained layer, and for the export's
+sub-pixel ConvTranspose (one Conv whose per-parity sub-kernels are zero-padded to a common window) the
+transposed convolution's own multiply-adds, not the padding's.
 Shapes come from shape inference after pinning the input dimensions (onnxruntime's symbolic inference, which
 resolves the Reshape/Pad targets built from Shape ops; onnx's own as a fallback, which leaves some unresolved).
 """
@@ -13,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-from onnx import shape_inference
+from onnx import numpy_helper, shape_inference
 
 COUNTED_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm")
 
@@ -47,20 +50,21 @@ def _shapes(model: onnx.ModelProto) -> dict[str, tuple[int, ...]]:
     return out
 
 
-def _node_flops(node: onnx.NodeProto, shapes: dict[str, tuple[int, ...]], attrs: dict) -> int | None:
-    """FLOPs of one node, or None where a shape is unknown."""
+def _node_flops(node: onnx.NodeProto, shapes: dict[str, tuple[int, ...]], attrs: dict,
+                nonzero: dict[str, int]) -> int | None:
+    """FLOPs of one node, or None where a shape is unknown. ``nonzero``: nonzero count of each constant weight."""
     ins = [shapes.get(i) for i in node.input]
     out = shapes.get(node.output[0])
     if node.op_type == "Conv":
         if out is None or ins[1] is None:
             return None
-        w = ins[1]  # [Cout, Cin / group, k...]
-        return 2 * int(np.prod(out)) * int(np.prod(w[1:]))
+        w = ins[1]  # [Cout, Cin / group, k...]: each output position meets every (nonzero) weight once
+        return 2 * int(np.prod((out[0], *out[2:]))) * nonzero.get(node.input[1], int(np.prod(w)))
     if node.op_type == "ConvTranspose":
         if ins[0] is None or ins[1] is None:
             return None
-        w = ins[1]  # [Cin, Cout / group, k...]: every input element meets Cout / group x prod(k) weights
-        return 2 * int(np.prod(ins[0])) * int(np.prod(w[1:]))
+        w = ins[1]  # [Cin, Cout / group, k...]: each input position meets every (nonzero) weight once
+        return 2 * int(np.prod((ins[0][0], *ins[0][2:]))) * nonzero.get(node.input[1], int(np.prod(w)))
     if node.op_type in ("MatMul", "Gemm"):
         if out is None or ins[0] is None:
             return None
@@ -76,11 +80,14 @@ def node_flops(model: onnx.ModelProto | str | Path, height: int, width: int, bat
         model = onnx.load(str(model))
     inferred = _pinned(model, {"N": batch, "H": height, "W": width})
     shapes = _shapes(inferred)
+    weights = {n.input[1] for n in inferred.graph.node if n.op_type in ("Conv", "ConvTranspose") and len(n.input) > 1}
+    nonzero = {t.name: int(np.count_nonzero(numpy_helper.to_array(t)))
+               for t in inferred.graph.initializer if t.name in weights}
     out: dict[str, tuple[str, int | None]] = {}
     for node in inferred.graph.node:
         if node.op_type in COUNTED_OPS:
             attrs = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
-            out[node.name or node.output[0]] = (node.op_type, _node_flops(node, shapes, attrs))
+            out[node.name or node.output[0]] = (node.op_type, _node_flops(node, shapes, attrs, nonzero))
     return out
 
 

@@ -7,12 +7,13 @@ rounding, ~1e-6 relative; ``--verify`` prints the disparity difference):
 
 1. BatchNormalization folded into the ConvTranspose before it (onnxruntime folds it into a Conv, not into a
    ConvTranspose, and after step 2 it would be one more pass over the up-sampled volume).
-2. 3-D ``ConvTranspose`` as sub-pixel Convs. onnxruntime's 3-D ConvTranspose goes through a generic col2im and runs at
-   ~10 GFLOP/s on an AVX-512 Xeon, about a tenth of its 3-D ``Conv``; the hourglass's last up-sampling (conv6) alone
-   took ~30 % of a ``rresm_small`` pair at 512x640. A stride-2 transposed convolution is exactly 2^n ordinary
-   convolutions with sub-kernels (one per output parity) whose outputs interleave (a Concat, a block Transpose and
-   a DepthToSpace). ``fused=True`` instead zero-pads the 2^n sub-kernels to one common window and writes a single
-   Conv: 2.4x the multiply-adds, slower in float, faster in int8 (see ``optimize_model``).
+2. 3-D ``ConvTranspose`` as a sub-pixel Conv. onnxruntime's 3-D ConvTranspose goes through a generic col2im and
+   runs at ~10-20 GFLOP/s on an AVX-512 Xeon, a fraction of its 3-D ``Conv``; the hourglass's last up-sampling
+   (conv6) alone took ~13 % of a ``rresm_small`` pair at 512x640. A stride-2 transposed convolution is exactly 2^n
+   ordinary convolutions with sub-kernels (one per output parity) whose outputs interleave; here the sub-kernels are
+   zero-padded to one common window and written as one Conv with 2^n x Cout outputs (2.4x the multiply-adds of the
+   2^n separate Convs, which in float ran within noise of it once their Concat is counted, and in int8 slower: one
+   form serves both), then the interleave (a block Transpose and a DepthToSpace).
 3. 3-D Convs with fewer than 8 outputs (the regression head's 16 -> 1) as one (1, 1, kw) Conv writing a block per
    (kd, kh) tap, Slices and a Sum: onnxruntime's 3-D Conv is im2col + GEMM, and with one output the 27x im2col was
    nearly all of its time (~7 GFLOP/s); the rewrite needs a 3x im2col (~1.7x faster on that node).
@@ -20,8 +21,10 @@ rounding, ~1e-6 relative; ``--verify`` prints the disparity difference):
 ``rewrite_conv3d_depth_concat`` (stack a 3-D Conv's depth taps on channels) is for the int8 graph only and is applied
 by ``rresm_infer.quantize``; in float it is slower.
 
-Only numpy and onnx are needed (no torch); the runtime never rewrites a graph on its own: a user runs this once and
-passes the written file, so the graph that runs is always the file named.
+``export.export_onnx`` applies ``optimize_model`` to every graph it writes (the shipped model carries the rewrites,
+recorded in its ``graph_rewrites`` metadata); this command is for graphs exported before that, and a second run
+finds nothing to rewrite. Only numpy and onnx are needed (no torch); the runtime never rewrites a graph on its own,
+so the graph that runs is always the file named.
 """
 from __future__ import annotations
 
@@ -109,49 +112,34 @@ def _decomposable(node: onnx.NodeProto, weight: np.ndarray) -> bool:
     return True
 
 
-def _subpixel_nodes(node: onnx.NodeProto, weight: np.ndarray, bias: str | None, prefix: str,
-                    fused: bool = False) -> tuple[list, list]:
-    """Nodes and initialisers that compute ``node`` (a decomposable ConvTranspose) from ordinary Convs.
-
-    ``fused``: one Conv whose kernel spans every parity's taps (zeros where a parity has none) and writes all the
-    parities' channel blocks, instead of one Conv per parity and a Concat.
-    """
+def _subpixel_nodes(node: onnx.NodeProto, weight: np.ndarray, bias: str | None, prefix: str) -> tuple[list, list]:
+    """Nodes and initialisers that compute ``node`` (a decomposable ConvTranspose) from one ordinary Conv, whose
+    kernel spans every parity's taps (zeros where a parity has none) and writes all the parities' channel blocks,
+    and the interleave."""
     a = _attrs(node)
     nd = weight.ndim - 2
     strides, pads = a["strides"], a.get("pads", [0] * 2 * nd)
     cout = weight.shape[1]
     x, y = node.input[0], node.output[0]
-    nodes, inits, parts = [], [], []
+    nodes, inits = [], []
     residue_list = list(itertools.product(*(range(s) for s in strides)))
     taps_of = {r: [_axis_taps(k, s, p, ri) for k, s, p, ri in zip(weight.shape[2:], strides, pads[:nd], r)]
                for r in residue_list}
-    if fused:  # a common window per axis: the union of every parity's input offsets
-        los = [min(taps_of[r][i][1] for r in residue_list) for i in range(nd)]
-        his = [max(off for r in residue_list for _, off in taps_of[r][i][0]) for i in range(nd)]
+    # A common window per axis: the union of every parity's input offsets.
+    los = [min(taps_of[r][i][1] for r in residue_list) for i in range(nd)]
+    his = [max(off for r in residue_list for _, off in taps_of[r][i][0]) for i in range(nd)]
+    size = [hi - lo + 1 for lo, hi in zip(los, his)]
     blocks = []
     for residues in residue_list:
-        axes = taps_of[residues]
-        if fused:
-            axes = [(taps, lo) for (taps, _), lo in zip(axes, los)]
-            size = [hi - lo + 1 for lo, hi in zip(los, his)]
-        else:
-            size = [max(off for _, off in taps) - lo + 1 for taps, lo in axes]
+        axes = [(taps, lo) for (taps, _), lo in zip(taps_of[residues], los)]
         sub = np.zeros((cout, weight.shape[0], *size), dtype=weight.dtype)  # Conv layout [Cout, Cin, t...]
         for combo in itertools.product(*(taps for taps, _ in axes)):
             src = (slice(None), slice(None), *(k for k, _ in combo))
             dst = (slice(None), slice(None), *(off - lo for (_, off), (_, lo) in zip(combo, axes)))
             sub[dst] = weight[src].T  # ConvTranspose stores [Cin, Cout], Conv wants [Cout, Cin]
-        begin = [-lo for _, lo in axes]
-        end = [t - 1 - b for t, b in zip(size, begin)]  # keeps each parity's output at the input length
-        if fused:
-            blocks.append(sub)
-            continue
-        name = f"{prefix}_w{''.join(map(str, residues))}"
-        inits.append(numpy_helper.from_array(sub, name))
-        out = f"{prefix}_y{''.join(map(str, residues))}"
-        inputs = [x, name] + ([bias] if bias else [])
-        nodes.append(helper.make_node("Conv", inputs, [out], name=out, kernel_shape=size, pads=begin + end))
-        parts.append(out)
+        blocks.append(sub)
+    begin = [-lo for lo in los]
+    end = [t - 1 - b for t, b in zip(size, begin)]  # keeps each parity's output at the input length
     # Interleave [N, prod(s) * Cout, *n] into [N, Cout, *(s * n)]. The last two axes go through DepthToSpace, which
     # onnxruntime runs ~2x faster than the equivalent element-wise 8-D Transpose; the leading axes (D of a 3-D
     # volume) through a Transpose whose innermost H x W block stays contiguous, i.e. a strided block copy.
@@ -167,16 +155,13 @@ def _subpixel_nodes(node: onnx.NodeProto, weight: np.ndarray, bias: str | None, 
     for n, v in (("zero", 0), ("one", 1), ("two", 2), ("hw", 2 + lead), ("end", 2 + nd)):
         const(n, [v])
     perm = [0, lead + 2] + [v for i in range(lead) for v in (lead + 3 + i, 1 + i)] + [lead + 1, nd + 2 + lead - 1, nd + 2 + lead]
-    if fused:
-        inits.append(numpy_helper.from_array(np.concatenate(blocks, axis=0), p("w")))
-        inputs = [x, p("w")]
-        if bias:  # the ConvTranspose bias, once per parity block
-            nodes.append(helper.make_node("Tile", [bias, p("parities")], [p("bias")], name=p("bias")))
-            const("parities", [len(residue_list)])
-            inputs.append(p("bias"))
-        nodes.append(helper.make_node("Conv", inputs, [p("cat")], name=p("cat"), kernel_shape=size, pads=begin + end))
-    else:
-        nodes.append(helper.make_node("Concat", parts, [p("cat")], axis=1))
+    inits.append(numpy_helper.from_array(np.concatenate(blocks, axis=0), p("w")))
+    inputs = [x, p("w")]
+    if bias:  # the ConvTranspose bias, once per parity block
+        nodes.append(helper.make_node("Tile", [bias, p("parities")], [p("bias")], name=p("bias")))
+        const("parities", [len(residue_list)])
+        inputs.append(p("bias"))
+    nodes.append(helper.make_node("Conv", inputs, [p("cat")], name=p("cat"), kernel_shape=size, pads=begin + end))
     nodes += [
         helper.make_node("Shape", [x], [p("shape")]),
         helper.make_node("Slice", [p("shape"), p("zero"), p("one")], [p("n")]),
@@ -244,19 +229,16 @@ def fold_batchnorm_into_conv_transpose(model: onnx.ModelProto) -> tuple[onnx.Mod
     return model, count
 
 
-def rewrite_conv_transpose(
-    model: onnx.ModelProto, min_rank: int = 3, fused: bool = False
-) -> tuple[onnx.ModelProto, int]:
+def rewrite_conv_transpose(model: onnx.ModelProto, min_rank: int = 3) -> tuple[onnx.ModelProto, int]:
     """Replace every decomposable ConvTranspose with >= ``min_rank`` spatial axes; returns (model, count).
 
-    2-D ConvTranspose is left alone by default: onnxruntime runs it well enough (a few ms here). ``fused``: see
-    ``_subpixel_nodes``.
+    2-D ConvTranspose is left alone by default: onnxruntime runs it well enough (a few ms here).
     """
     def replace(node: onnx.NodeProto, weight: np.ndarray, inits: dict) -> Replacement | None:
         if weight.ndim - 2 < min_rank or not _decomposable(node, weight):
             return None
         bias = node.input[2] if len(node.input) > 2 and node.input[2] else None
-        return _subpixel_nodes(node, weight, bias, f"{node.name or node.output[0]}{SUBPIXEL_MARK}", fused)
+        return _subpixel_nodes(node, weight, bias, f"{node.name or node.output[0]}{SUBPIXEL_MARK}")
 
     return _rewrite_each(model, "ConvTranspose", replace)
 
@@ -394,27 +376,39 @@ def _depth_concat_nodes(node: onnx.NodeProto, weight: np.ndarray, a: dict) -> Re
     return new_nodes, added
 
 
-def optimize_model(model: onnx.ModelProto, fused_subpixel: bool = False) -> tuple[onnx.ModelProto, dict[str, int]]:
-    """All rewrites, in order; returns the model and the number of nodes each rewrite replaced.
+REWRITES_KEY = "graph_rewrites"  # metadata: "name:count,..." summed over every run the graph went through
 
-    ``fused_subpixel``: one Conv for all parities of a ConvTranspose (what ``rresm_infer.quantize`` uses: one
-    QLinearConv with 8 x Cout outputs beats eight narrow ones); the float graph keeps one Conv per parity, which
-    onnxruntime runs faster than the fused kernel's 2.4x multiply-adds (34 vs 42 ms on conv6 at 512x640).
+
+def rewrites_of(model: onnx.ModelProto) -> dict[str, int]:
+    """The rewrite counts recorded in ``model``'s metadata (empty for a graph no rewrite has touched)."""
+    value = next((e.value for e in model.metadata_props if e.key == REWRITES_KEY), "")
+    return {k: int(v) for k, v in (item.split(":") for item in value.split(",") if item)}
+
+
+def optimize_model(model: onnx.ModelProto) -> tuple[onnx.ModelProto, dict[str, int]]:
+    """All rewrites, in order; returns the model and the number of nodes each rewrite replaced in this run.
+
+    The model's ``graph_rewrites`` metadata adds this run's counts to those it already carried, so a graph rewritten
+    at export and again by hand still says what was done to it.
     """
     counts = {}
     model, counts["conv_transpose_batchnorm_folded"] = fold_batchnorm_into_conv_transpose(model)
-    model, counts["conv_transpose_subpixel"] = rewrite_conv_transpose(model, fused=fused_subpixel)
+    model, counts["conv_transpose_subpixel"] = rewrite_conv_transpose(model)
     model, counts["narrow_conv3d_taps"] = rewrite_narrow_conv3d(model)
+    total = rewrites_of(model)
+    for k, v in counts.items():
+        total[k] = total.get(k, 0) + v
+    for entry in [e for e in model.metadata_props if e.key == REWRITES_KEY]:
+        model.metadata_props.remove(entry)
+    model.metadata_props.append(onnx.StringStringEntryProto(
+        key=REWRITES_KEY, value=",".join(f"{k}:{v}" for k, v in total.items())))
     return model, counts
 
 
 def optimize_file(src: str | Path, dst: str | Path) -> int:
-    """Rewrite ``src`` into ``dst`` (metadata kept, plus ``graph_rewrites``); returns the number of nodes rewritten."""
+    """Rewrite ``src`` into ``dst`` (metadata kept, ``graph_rewrites`` updated); returns the number of nodes rewritten
+    in this run."""
     model, counts = optimize_model(onnx.load(str(src)))
-    for entry in [e for e in model.metadata_props if e.key == "graph_rewrites"]:  # a re-run records only its own
-        model.metadata_props.remove(entry)
-    model.metadata_props.append(onnx.StringStringEntryProto(
-        key="graph_rewrites", value=",".join(f"{k}:{v}" for k, v in counts.items())))
     onnx.checker.check_model(model)
     onnx.save(model, str(dst))
     return sum(counts.values())
@@ -436,9 +430,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("dst")
     p.add_argument("--verify", metavar="HxW", help="compare both graphs on a random pair of this size")
     args = p.parse_args(argv)
-    optimize_file(args.src, args.dst)
-    rewrites = {p.key: p.value for p in onnx.load(args.dst, load_external_data=False).metadata_props}["graph_rewrites"]
-    print(f"wrote {args.dst}: nodes rewritten {rewrites}")
+    count = optimize_file(args.src, args.dst)
+    recorded = rewrites_of(onnx.load(args.dst, load_external_data=False))
+    print(f"wrote {args.dst}: {count} nodes rewritten in this run; graph_rewrites now {recorded}")
     if args.verify:
         h, w = (int(v) for v in args.verify.lower().split("x"))
         print(f"max |disparity difference| at {h}x{w}: {max_difference(args.src, args.dst, h, w):.2e} px")

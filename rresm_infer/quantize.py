@@ -3,9 +3,8 @@
     python -m rresm_infer.quantize IN.onnx OUT.int8.onnx [--pairs 8] [--size 256x320] [--ops Conv,Relu]
     python -m rresm_infer.quantize IN.onnx OUT.int8.onnx --compare-only    # the change on the real pairs only
 
-IN is the exported float graph: the rewrites of ``rresm_infer.optimize`` are applied first (ConvTranspose as one
-fused sub-pixel Conv, which int8 runs faster than the float graph's one Conv per parity; narrow 3-D Convs as tap
-convolutions). After writing, it reports the mean |disparity change| (px) of OUT against IN on the real pairs of
+IN is the exported float graph: the rewrites of ``rresm_infer.optimize`` (which the export already applied to the
+shipped model: then there is nothing left to rewrite) come first. After writing, it reports the mean |disparity change| (px) of OUT against IN on the real pairs of
 ../shared/data (Middlebury Motorcycle as given, the SCARED ds1 kf1 raw pair rectified by the SDK), where that folder
 exists.
 
@@ -135,9 +134,8 @@ def quantize_file(
         # Shape inference and the basic fusions first (Conv+BN folded), as onnxruntime recommends: ranges are then
         # taken on the tensors that will actually be quantised.
         pre, rewritten = Path(tmp) / "pre.onnx", Path(tmp) / "rewritten.onnx"
-        # The float rewrites first, with the sub-pixel parities fused into one Conv (the int8 choice); a graph that
-        # went through rresm_infer.optimize already has no ConvTranspose left and keeps its one-Conv-per-parity form.
-        onnx.save(optimize_model(onnx.load(str(src)), fused_subpixel=True)[0], str(rewritten))
+        # The float rewrites first (a no-op on a graph the export or rresm_infer.optimize already rewrote).
+        onnx.save(optimize_model(onnx.load(str(src)))[0], str(rewritten))
         quant_pre_process(str(rewritten), str(pre), skip_symbolic_shape=True)
         graph = onnx.load(str(pre))
         stacked = 0

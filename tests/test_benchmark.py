@@ -6,7 +6,7 @@ import numpy as np
 import onnx
 import pytest
 from click.testing import CliRunner
-from onnx import TensorProto, helper
+from onnx import TensorProto, helper, numpy_helper
 
 from rresm_infer.benchmark import STAGES, main
 from rresm_infer.flops import count_flops
@@ -29,7 +29,8 @@ def test_json_structure(report):
     assert {"machine", "settings", "matmul_gflops", "results"} <= data.keys()
     assert data["matmul_gflops"]["median"] > 0 and data["machine"]["physical_cores"] >= 1
     paths = {r["path"] for r in data["results"]}
-    assert {"ort-fp32", "ort-fp32-opt", "torch-fp32", "sgbm"} <= paths
+    # The shipped graph carries the optimize rewrites already (the export applies them): no ort-fp32-opt row.
+    assert paths == {"ort-fp32", "torch-fp32", "sgbm"}
     assert {tuple(r["size"]) for r in data["results"]} == {(64, 96), (96, 128)}
     for r in data["results"]:
         assert set(r["stages_ms"]) == set(STAGES)
@@ -61,7 +62,7 @@ def test_table_printed(report):
 
 def test_flops_of_a_known_graph(tmp_path):
     # Conv 3 -> 8, k3, on 1x3xHxW "same" padding: 2 * 8 * H * W * 3 * 9; then MatMul [H*W... ] kept simple.
-    w = helper.make_tensor("w", TensorProto.FLOAT, [8, 3, 3, 3], np.zeros(8 * 27, np.float32))
+    w = helper.make_tensor("w", TensorProto.FLOAT, [8, 3, 3, 3], np.ones(8 * 27, np.float32))
     m = helper.make_tensor("m", TensorProto.FLOAT, [16, 4], np.zeros(64, np.float32))
     nodes = [helper.make_node("Conv", ["x", "w"], ["y"], pads=[1, 1, 1, 1]), helper.make_node("MatMul", ["y", "m"], ["z"])]
     graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["N", 3, "H", "W"])],
@@ -73,6 +74,37 @@ def test_flops_of_a_known_graph(tmp_path):
     assert result["unresolved"] == []
 
 
+def _conv_transpose_model():
+    rng = np.random.default_rng(0)
+    w = numpy_helper.from_array(rng.standard_normal((6, 4, 3, 3, 3)).astype(np.float32), "w")
+    node = helper.make_node("ConvTranspose", ["x", "w"], ["y"], strides=[2, 2, 2], pads=[1] * 6,
+                            output_padding=[1, 1, 1], kernel_shape=[3, 3, 3])
+    graph = helper.make_graph([node], "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 6, 3, "H", "W"])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 4, 6, "H2", "W2"])], [w])
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def test_opt_row_only_for_a_graph_with_something_to_rewrite(tmp_path):
+    from rresm_infer.benchmark import available_rows
+
+    plain = tmp_path / "plain.onnx"
+    onnx.save(_conv_transpose_model(), str(plain))
+    assert [r.name for r in available_rows(plain, None, (), tmp_path, 1)] == ["ort-fp32", "ort-fp32-opt", "sgbm"]
+
+
+def test_flops_count_a_subpixel_rewrite_as_its_conv_transpose():
+    """The export's sub-pixel Conv zero-pads each parity's sub-kernel to a common window (2.4x the multiply-adds
+    in 3-D); counted by nonzero weights it does the transposed convolution's work: 2 x input voxels x Cin x Cout x 27."""
+    from rresm_infer.optimize import rewrite_conv_transpose
+
+    model = _conv_transpose_model()
+    expected = 2 * (3 * 5 * 7) * 6 * 4 * 27
+    assert count_flops(model, 5, 7)["total"] == expected
+    rewritten, count = rewrite_conv_transpose(model)
+    assert count == 1 and "ConvTranspose" not in {n.op_type for n in rewritten.graph.node}
+    assert count_flops(rewritten, 5, 7)["total"] == expected
+
+
 def test_each_int8_file_gets_its_own_row(tmp_path):
     from rresm_infer.benchmark import available_rows
 
@@ -80,6 +112,6 @@ def test_each_int8_file_gets_its_own_row(tmp_path):
     a, b = tmp_path / "int8.onnx", tmp_path / "int8-ff.onnx"
     one = [r.name for r in available_rows(model, None, (a,), tmp_path, 1)]
     two = {r.name: r for r in available_rows(model, None, (a, b), tmp_path, 1)}
-    assert one == ["ort-fp32", "ort-fp32-opt", "ort-int8", "sgbm"]
+    assert one == ["ort-fp32", "ort-int8", "sgbm"]  # the shipped graph has nothing left to optimise
     assert [n for n in two if n.startswith("ort-int8")] == ["ort-int8:int8", "ort-int8:int8-ff"]
     assert two["ort-int8:int8-ff"].model == str(b)

@@ -96,6 +96,41 @@ def test_mca_axis_maxima_exact_and_one_axis_per_reduce(tmp_path):
     assert len(reduces) == 5 and all(len(a) == 1 for a in axes), axes
 
 
+def test_mca_equals_the_literal_release_form_in_float64():
+    """Eqs. 2-5 written out (instance-normalised volume, two-axis maxima, the product of three maps) against MCA's
+    folded form (maxima taken before the scale, the scale joined to a_D, the squares summed inside one reduction)."""
+    torch.manual_seed(0)
+    m = MCA(8, d_state=16, expand=2).double().eval()
+    x = torch.randn(2, 8, 6, 5, 7, dtype=torch.float64) * 3 + 1
+    xn = torch.nn.functional.instance_norm(x, eps=1e-5)
+    d, h, w = x.shape[2:]
+    z = torch.cat([m.proj_d(xn.amax((3, 4)).transpose(1, 2)), m.proj_h(xn.amax((2, 4)).transpose(1, 2)),
+                   m.proj_w(xn.amax((2, 3)).transpose(1, 2))], 1)
+    a_d, a_h, a_w = (torch.sigmoid(t).transpose(1, 2) for t in torch.split(torch.sigmoid(m.mamba(z)), [d, h, w], 1))
+    ref = xn * a_d[..., :, None, None] * a_h[..., None, :, None] * a_w[..., None, None, :]
+    with torch.no_grad():
+        torch.testing.assert_close(m(x), ref, rtol=1e-12, atol=1e-12)
+
+
+def test_exported_mca_writes_the_volume_three_times(tmp_path):
+    """Every full-size tensor the MCA graph writes is a pass over the volume (memory-bound: the MCA on the
+    full-resolution volume was ~9 % of a pair): centred, and two products for Eq. 5."""
+    import warnings
+
+    import onnx
+
+    x = torch.randn(1, 4, 6, 5, 7)
+    path = tmp_path / "mca.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(MCA(4, d_state=8, expand=2).eval(), (x,), str(path), opset_version=17, dynamo=False)
+    model = onnx.shape_inference.infer_shapes(onnx.load(str(path)))
+    shapes = {v.name: [d.dim_value for d in v.type.tensor_type.shape.dim]
+              for v in [*model.graph.value_info, *model.graph.output]}
+    full = [n.op_type for n in model.graph.node if shapes.get(n.output[0]) == list(x.shape)]
+    assert full == ["Sub", "Mul", "Mul"], full
+
+
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_forward_shapes_train_and_eval(name):
     torch.manual_seed(0)

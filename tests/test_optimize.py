@@ -12,6 +12,7 @@ from rresm_infer.optimize import (
     rewrite_conv3d_depth_concat,
     rewrite_conv_transpose,
     rewrite_narrow_conv3d,
+    rewrites_of,
 )
 
 
@@ -53,28 +54,26 @@ def _copy(model):
     return copy
 
 
-@pytest.mark.parametrize("fused", [False, True])
 @pytest.mark.parametrize("bias", [False, True])
-def test_3d_stride2_matches_conv_transpose(bias, fused):
+def test_3d_stride2_matches_conv_transpose(bias):
     model = _model(3, 2, 1, 1, (0, 0, 0), bias)
     x = np.random.default_rng(1).standard_normal((2, 6, 3, 5, 4)).astype(np.float32)
     ref = _run(model, x)
-    rewritten, count = rewrite_conv_transpose(_copy(model), fused=fused)
+    rewritten, count = rewrite_conv_transpose(_copy(model))
     onnx.checker.check_model(rewritten)
     ops = [n.op_type for n in rewritten.graph.node]
     assert count == 1 and "ConvTranspose" not in ops
-    assert ops.count("Conv") == (1 if fused else 8)
+    assert ops.count("Conv") == 1
     got = _run(rewritten, x)
     assert got.shape == ref.shape == (2, 4, 6, 10, 8)
     np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("fused", [False, True])
-def test_2d_even_kernel_when_asked(fused):
+def test_2d_even_kernel_when_asked():
     model = _model(4, 2, 1, 0, (0, 0))
     x = np.random.default_rng(2).standard_normal((1, 6, 5, 7)).astype(np.float32)
     ref = _run(model, x)
-    rewritten, count = rewrite_conv_transpose(model, min_rank=2, fused=fused)
+    rewritten, count = rewrite_conv_transpose(model, min_rank=2)
     assert count == 1
     np.testing.assert_allclose(_run(rewritten, x), ref, rtol=1e-5, atol=1e-5)
 
@@ -150,3 +149,6 @@ def test_optimize_file_records_every_rewrite(tmp_path):
     assert meta["graph_rewrites"] == "conv_transpose_batchnorm_folded:0,conv_transpose_subpixel:0,narrow_conv3d_taps:1"
     x = np.random.default_rng(7).standard_normal((1, 4, 3, 5, 6)).astype(np.float32)
     assert np.abs(_run(onnx.load(str(tmp_path / "b.onnx")), x) - _run(model, x)).max() <= 1e-4
+    # A second run finds nothing to rewrite and keeps what the first one recorded.
+    assert optimize_file(tmp_path / "b.onnx", tmp_path / "c.onnx") == 0
+    assert rewrites_of(onnx.load(str(tmp_path / "c.onnx")))["narrow_conv3d_taps"] == 1
