@@ -15,7 +15,8 @@ depth-tap stacking and the sub-pixel interleave); the cost volume, the Mamba2 sc
 normalisations stay float, because their dynamic ranges (products of features, exp of cumulated decays, softmax
 logits) do not survive 8 bits. Weights are per-channel symmetric int8, activations uint8 with MinMax ranges over the
 calibration pairs (U8S8 is the pairing MLAS's VNNI/AMX kernels take; percentile ranges cost accuracy here, entropy
-gave MinMax's). Convs with fewer than 8 outputs stay float, and any named in ``--keep-float`` (or by a preset of
+gave MinMax's). Convs with fewer than 8 outputs stay float, so do 3-D 1x1x1 Convs that only float ops read (MCA's
+input redirections: ``pointwise_into_float``), and any named in ``--keep-float`` (or by a preset of
 ``KEEP_FLOAT_PRESETS``). 3-D Convs with <= 16 input channels get their depth taps stacked on channels first
 (``rresm_infer.optimize.rewrite_conv3d_depth_concat``): MLAS's int8 kernel runs them 2-3x faster that way.
 
@@ -144,15 +145,16 @@ def quantize_file(
         for i, node in enumerate(graph.graph.node):  # exclusion goes by node name: every node needs one
             node.name = node.name or f"{node.op_type}_{i}"
         onnx.save(graph, str(pre))
-        kept_float = narrow_convs(graph, min_out_channels)
-        kept_float += [n.name for n in graph.graph.node
-                       if n.op_type == "Conv" and n.name not in kept_float and any(k in n.name for k in keep_float)]
         stacking = [n.name for n in graph.graph.node
                     if (n.op_type == "Slice" and DEPTH_TAP_SUFFIX in n.name) or n.name.endswith(DEPTH_CONCAT_SUFFIX)]
         # The sub-pixel interleave after a quantised Conv (Reshape, Transpose, DepthToSpace: pure data movement, the
         # quantiser gives them their input's scale) runs on uint8 and dequantises once, after it.
         interleave = [n.name for n in graph.graph.node
                       if SUBPIXEL_MARK in n.name and n.op_type in ("Reshape", "Transpose", "DepthToSpace")]
+        kept_float = narrow_convs(graph, min_out_channels)
+        kept_float += [n for n in pointwise_into_float(graph, op_types, {*stacking, *interleave}) if n not in kept_float]
+        kept_float += [n.name for n in graph.graph.node
+                       if n.op_type == "Conv" and n.name not in kept_float and any(k in n.name for k in keep_float)]
         chosen = [n.name for n in graph.graph.node if n.op_type in op_types and n.name not in kept_float]
         chosen += stacking + interleave
         moved = {"Slice", "Concat", "Reshape", "Transpose", "DepthToSpace"}
@@ -276,6 +278,36 @@ def shapes_from_codes(model: onnx.ModelProto) -> int:
     for n in dead:
         model.graph.node.remove(n)
     return count
+
+
+def pointwise_into_float(model: onnx.ModelProto, op_types: tuple[str, ...], quantized: set[str]) -> list[str]:
+    """Names of the 3-D 1x1x1 Convs (group 1) whose every consumer stays float: kept float themselves.
+
+    Such a Conv does Cin multiply-adds per output value, and its int8 output would be dequantised right away for
+    the float op that reads it: a full pass over the volume per consumer (onnxruntime duplicates the
+    DequantizeLinear for each), more than the int8 arithmetic saves. In RRESM these are the 1x1x1 redirections in
+    front of MCA (whose normalisation and products stay float): for redir1 two DequantizeLinear of the 1/4
+    volume, ~27 ms at 512x640, for a conv of 16 multiply-adds per voxel (measured: 36-44 ms less kernel time per
+    pair, two profiles each). A consumer counts as quantised when its op type is in ``op_types`` or its name is in
+    ``quantized``. 2-D pointwise convs are left to the quantiser: in the encoder they feed residual Adds, which
+    onnxruntime fuses with their Q/DQ into QLinearAdd, so they do stay int8.
+    """
+    weights = {t.name: tuple(t.dims) for t in model.graph.initializer}
+    consumers: dict[str, list[onnx.NodeProto]] = {}
+    for n in model.graph.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    outputs = {o.name for o in model.graph.output}
+    out = []
+    for n in model.graph.node:
+        dims = weights.get(n.input[1]) if n.op_type == "Conv" and len(n.input) > 1 else None
+        group = next((a.i for a in n.attribute if a.name == "group"), 1)
+        if dims is None or len(dims) != 5 or group != 1 or any(k != 1 for k in dims[2:]) or n.output[0] in outputs:
+            continue
+        users = consumers.get(n.output[0], [])
+        if users and all(u.op_type not in op_types and u.name not in quantized for u in users):
+            out.append(n.name)
+    return out
 
 
 def narrow_convs(model: onnx.ModelProto, min_out_channels: int) -> list[str]:

@@ -163,3 +163,33 @@ def test_keep_float_presets_name_real_convs():
     convs = [n.name for n in onnx.load(str(model), load_external_data=False).graph.node if n.op_type == "Conv"]
     for fragment in KEEP_FLOAT_PRESETS["high-res-features"]:
         assert any(fragment in name for name in convs), fragment
+
+
+def test_pointwise_3d_convs_that_feed_only_float_ops_stay_float():
+    """A 1x1x1 Conv read only by float ops (MCA's normalisation) would be dequantised right after it: kept float.
+    Not when a quantised op reads it, not for a 3x3x3 kernel, not for a 2-D 1x1 (encoder convs feeding residual
+    Adds, which onnxruntime runs as QLinearAdd)."""
+    from rresm_infer.quantize import pointwise_into_float
+
+    rng = np.random.default_rng(0)
+    w = lambda name, *shape: numpy_helper.from_array(rng.standard_normal(shape).astype(np.float32), name)  # noqa: E731
+    inits = [w("p3", 4, 4, 1, 1, 1), w("k3", 4, 4, 3, 3, 3), w("p2", 4, 4, 1, 1)]
+    nodes = [
+        helper.make_node("Conv", ["v", "p3"], ["a"], name="redir"),  # -> ReduceMean and Sub only: float
+        helper.make_node("ReduceMean", ["a"], ["am"], axes=[4]),
+        helper.make_node("Sub", ["a", "am"], ["ac"]),
+        helper.make_node("Conv", ["v", "p3"], ["b"], name="to_relu"),  # -> Relu: quantised consumer
+        helper.make_node("Relu", ["b"], ["br"]),
+        helper.make_node("Conv", ["v", "k3"], ["c"], name="wide", pads=[1] * 6),  # 27 taps: int8 pays
+        helper.make_node("ReduceMean", ["c"], ["cm"], axes=[4]),
+        helper.make_node("Conv", ["img", "p2"], ["d"], name="pointwise_2d"),
+        helper.make_node("ReduceMean", ["d"], ["dm"], axes=[3]),
+        helper.make_node("Conv", ["v", "p3"], ["e"], name="to_stacking"),  # read by a quantised data-movement node
+        helper.make_node("Slice", ["e", "s0", "s1"], ["es"], name="tap"),
+    ]
+    inits += [numpy_helper.from_array(np.array([0], np.int64), "s0"), numpy_helper.from_array(np.array([1], np.int64), "s1")]
+    vi = lambda n, r: helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 4] + [2] * r)  # noqa: E731
+    graph = helper.make_graph(nodes, "g", [vi("v", 3), vi("img", 2)],
+                              [vi(n, 3) for n in ("ac", "br", "cm", "es")] + [vi("dm", 2)], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    assert pointwise_into_float(model, ("Conv", "Relu"), {"tap"}) == ["redir"]
