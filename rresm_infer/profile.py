@@ -3,7 +3,7 @@
     python -m rresm_infer.profile MODEL.onnx [--size 512x640] [--runs 3] [--threads N]
 
 Parts are read off the exporter's node names (``/model/<module>/...``): feature net, cost volume (the loop of
-slice-multiply-mean sits directly in RRESM.forward), 3-D hourglass convs, MCA/Mamba2, regression head, HFDO, and
+slice-multiply-sum sits directly in RRESM.forward), 3-D hourglass convs, MCA/Mamba2, regression head, HFDO, and
 "layout" for onnxruntime's own NCHWc reorders. Each Conv-like node's GFLOP/s joins the profile with
 ``rresm_infer.flops`` (nodes onnxruntime fused or renamed keep their share under their op type).
 """
