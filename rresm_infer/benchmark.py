@@ -10,6 +10,9 @@ Paths (rows), each through the same SDK pipeline (rectify -> pre-process -> infe
                     --int8 files give one row each, ``ort-int8:<file stem>``)
   torch-fp32        PyTorch eager on the same weights (only where torch imports and the weights are known:
                     --checkpoint, or the random-weight graph this command exports itself when no model exists)
+  ov-fp32, ov-bf16  the model through OpenVINO's CPU runtime in f32 and bf16 (``providers="openvino"`` and
+                    ``"openvino-bf16"``; only where OpenVINO imports, bf16 only where the CPU supports it)
+  ov-int8           each --int8 file through OpenVINO (``providers="openvino"`` with that file as the model)
   sgbm              OpenCV StereoSGBM 3-way, 192 disparities (classical reference; no network pre-processing)
 
 Method: all rows of one size are built first and warmed up, then timed round-robin (the starting row rotates each
@@ -48,7 +51,7 @@ class RowSpec:
     """Everything a (sub)process needs to rebuild one row: plain data, so it crosses a process boundary as JSON."""
 
     name: str
-    kind: str  # "onnx" | "torch" | "sgbm"
+    kind: str  # "onnx" | "openvino" | "openvino-bf16" | "torch" | "sgbm"
     model: str | None = None  # ONNX file (onnx rows; torch rows use it for the graph contract)
     checkpoint: str | None = None  # torch rows: .pt with {config, state_dict}
     threads: int = 1
@@ -91,12 +94,21 @@ def machine_info() -> dict:
         "isa": [f for f in ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_int8") if f" {f}" in flags],
         "platform": platform.platform(), "python": platform.python_version(), "numpy": np.__version__,
         "onnxruntime": ort.__version__, "opencv": cv2.__version__, "torch": _torch_version(),
+        "openvino": _openvino_version(),
     }
     try:
         info["load_average"] = list(os.getloadavg())
     except OSError:
         pass
     return info
+
+
+def _openvino_version() -> str | None:
+    try:
+        import openvino
+    except ImportError:
+        return None
+    return str(openvino.__version__)
 
 
 def _torch_version() -> str | None:
@@ -177,7 +189,8 @@ def build_path(spec: RowSpec, width: int, height: int) -> Callable[[np.ndarray, 
         return _sgbm_path(calibration, width, height)
     from .estimator import DepthEstimator
 
-    est = DepthEstimator(spec.model, calibration, providers="cpu", intra_op_threads=spec.threads)
+    providers = spec.kind if spec.kind.startswith("openvino") else "cpu"
+    est = DepthEstimator(spec.model, calibration, providers=providers, intra_op_threads=spec.threads)
     if spec.kind == "torch":
         # DepthEstimator has no session argument; swapping its session keeps every other stage the SDK's own.
         est.session = _TorchSession(str(spec.checkpoint), est.session, spec.threads)  # type: ignore[assignment]
@@ -285,9 +298,27 @@ def available_rows(model: Path, checkpoint: Path | None, int8: tuple[Path, ...],
     for path in int8:  # several int8 variants (e.g. with more layers kept float) each get their own row
         name = "ort-int8" if len(int8) == 1 else f"ort-int8:{path.stem}"
         rows.append(RowSpec(name, "onnx", str(path), threads=threads))
+    for kind, name in openvino_rows():
+        rows.append(RowSpec(name, kind, str(model), threads=threads))
+        if kind == "openvino":  # OpenVINO runs the QDQ files too (its own int8 kernels, f32 between them)
+            rows += [RowSpec("ov-int8" if len(int8) == 1 else f"ov-int8:{path.stem}", kind, str(path),
+                             threads=threads) for path in int8]
     if checkpoint is not None and _torch_version() is not None:
         rows.append(RowSpec("torch-fp32", "torch", str(model), str(checkpoint), threads=threads))
     rows.append(RowSpec("sgbm", "sgbm"))
+    return rows
+
+
+def openvino_rows() -> list[tuple[str, str]]:
+    """(provider, row name) of the OpenVINO paths this machine can run: none without OpenVINO, no bf16 without
+    the CPU's bf16 support."""
+    try:
+        import openvino
+    except ImportError:
+        return []
+    rows = [("openvino", "ov-fp32")]
+    if "BF16" in openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+        rows.append(("openvino-bf16", "ov-bf16"))
     return rows
 
 

@@ -23,7 +23,7 @@ from .formats import IMAGE_SUFFIXES
 PROG = "rresm-infer"
 EXIT_ERROR = 2
 EXIT_INTERNAL = 1
-PROVIDERS = ("auto", "cpu", "cuda", "tensorrt")
+PROVIDERS = ("auto", "cpu", "cuda", "tensorrt", "openvino", "openvino-bf16")
 
 Pair = tuple[str, "np.ndarray | Path", "np.ndarray | Path", str, str]  # stem, left, right, left name, right name
 

@@ -24,7 +24,7 @@ from .errors import CalibrationError, ImageError, InferenceError
 from .images import check_color_order, convert_color_order, load_pair
 from .padding import pad_to_multiple, padding_for, resize_disparity, resize_image, scaled_size, unpad
 from .rectification import StereoRectifier
-from .session import StereoSession, default_model_path
+from .session import default_model_path, open_session
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +96,10 @@ class DepthEstimator:
     GPU: ``providers="cuda"`` runs CUDA with IO binding; ``"tensorrt"`` runs TensorRT with CUDA and CPU fallbacks,
     fp16 unless ``trt_fp16_enable=False``, engines cached in ``trt_engine_cache_path`` (default
     ``~/.cache/rresm_infer/trt``). ``io_binding`` overrides the default (on for CUDA and TensorRT, off for CPU).
+
+    OpenVINO (``pip install 'rresm-infer[openvino]'``): ``providers="openvino"`` runs the same graph through
+    OpenVINO's CPU runtime in f32, ``"openvino-bf16"`` in bf16 (faster, less exact: see the README's Speed section);
+    ``intra_op_threads`` sets its thread count. Neither is ever chosen by ``"auto"``.
     """
 
     def __init__(
@@ -134,7 +138,7 @@ class DepthEstimator:
             raise ValueError("focal_px and baseline_mm must be positive")
         self.focal_px, self.baseline_mm = focal_px, baseline_mm
         self.model_path = Path(model) if model is not None else default_model_path()
-        self.session = StereoSession(
+        self.session = open_session(
             self.model_path, providers=providers, intra_op_threads=intra_op_threads,
             trt_fp16_enable=trt_fp16_enable, trt_engine_cache_path=trt_engine_cache_path, io_binding=io_binding,
         )

@@ -2,6 +2,7 @@
 
     python -m rresm_infer.quantize IN.onnx OUT.int8.onnx [--pairs 8] [--size 256x320] [--ops Conv,Relu]
     python -m rresm_infer.quantize IN.onnx OUT.int8.onnx --compare-only    # the change on the real pairs only
+    python -m rresm_infer.quantize IN.onnx IN.onnx --compare-only --provider openvino-bf16   # a runtime's precision
 
 IN is the exported float graph: the rewrites of ``rresm_infer.optimize`` (which the export already applied to the
 shipped model: then there is nothing left to rewrite) come first. After writing, it reports the mean |disparity change| (px) of OUT against IN on the real pairs of
@@ -331,18 +332,19 @@ def real_pairs(data: Path) -> list[tuple[str, Path, Path, Path | None]]:
     return [c for c in candidates if c[1].is_file() and c[2].is_file()]
 
 
-def disparity_change(reference: str | Path, candidate: str | Path, data: Path) -> list[dict]:
+def disparity_change(reference: str | Path, candidate: str | Path, data: Path, providers: str = "cpu") -> list[dict]:
     """Per real pair: mean / p99 / max |disparity(candidate) - disparity(reference)| in px over valid pixels.
 
-    Both models run through the SDK's own DepthEstimator (rectification, padding, resizing as in production);
-    pixels count where the reference's disparity is valid.
+    Both models run through the SDK's own DepthEstimator (rectification, padding, resizing as in production), the
+    reference on onnxruntime's CPU provider, the candidate on ``providers`` (e.g. ``"openvino-bf16"``: the same
+    file then measures a runtime's precision); pixels count where the reference's disparity is valid.
     """
     from .estimator import DepthEstimator
 
     rows = []
     for name, left, right, calib in real_pairs(data):
         ref = DepthEstimator(reference, calib, providers="cpu").predict(left, right)
-        got = DepthEstimator(candidate, calib, providers="cpu").predict(left, right)
+        got = DepthEstimator(candidate, calib, providers=providers).predict(left, right)
         diff = np.abs(got.disparity - ref.disparity)[ref.valid]
         rows.append({"pair": name, "pixels": int(diff.size), "mean_px": float(diff.mean()),
                      "p99_px": float(np.percentile(diff, 99)), "max_px": float(diff.max()),
@@ -367,6 +369,8 @@ def main(argv: list[str] | None = None) -> None:
                         + ", ".join(KEEP_FLOAT_PRESETS))
     p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     p.add_argument("--compare-only", action="store_true", help="do not quantise; compare DST against SRC")
+    p.add_argument("--provider", default="cpu",
+                   help="run DST on this provider for the comparison (SRC always on cpu), e.g. openvino-bf16")
     args = p.parse_args(argv)
     if not args.compare_only:
         h, w = (int(v) for v in args.size.lower().split("x"))
@@ -374,7 +378,7 @@ def main(argv: list[str] | None = None) -> None:
                       args.depth_concat_max_in, keep_float_fragments(args.keep_float),
                       args.calibration)
         print(f"wrote {args.dst}")
-    rows = disparity_change(args.src, args.dst, args.data)
+    rows = disparity_change(args.src, args.dst, args.data, args.provider)
     if not rows:
         print(f"no real pairs under {args.data}: disparity change not measured")
     for r in rows:

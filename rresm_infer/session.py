@@ -29,6 +29,9 @@ _PROVIDER_ALIASES = {
     "tensorrt": "TensorrtExecutionProvider",
 }
 _CPU, _CUDA, _TRT = "CPUExecutionProvider", "CUDAExecutionProvider", "TensorrtExecutionProvider"
+# Not onnxruntime providers: these run the same graph through OpenVINO's CPU runtime (``openvino_session``), at the
+# inference precision given.
+OPENVINO_PROVIDERS = {"openvino": "f32", "openvino-bf16": "bf16"}
 # Providers whose memory is on a CUDA device: IO binding puts the output there.
 _CUDA_DEVICE_PROVIDERS = (_CUDA, _TRT)
 # TensorRT engines are keyed by model, GPU and TensorRT version inside the folder, so one per-user folder serves all
@@ -94,7 +97,8 @@ def resolve_providers(
         if key == "auto":
             names, required = ([_CUDA] if _CUDA in available else []), None
         elif key not in _PROVIDER_ALIASES:
-            raise ProviderError(f"unknown provider {providers!r}; use auto, cpu, cuda, tensorrt or a list")
+            raise ProviderError(f"unknown provider {providers!r}; use auto, cpu, cuda, tensorrt, openvino, "
+                                f"openvino-bf16 or a list")
         else:
             names = [_PROVIDER_ALIASES[key]]
             if names[0] == _TRT and _CUDA in available:
@@ -126,7 +130,21 @@ def resolve_providers(
     return ProviderPlan(names, options, required)
 
 
-class StereoSession:
+class ModelMetadata:
+    """The graph's metadata (``model_name``, ``model_version``, ...) as a session of either runtime reports it."""
+
+    metadata: Mapping[str, str]
+
+    @property
+    def model_name(self) -> str | None:
+        return self.metadata.get("model_name")
+
+    @property
+    def model_version(self) -> str | None:
+        return self.metadata.get("model_version")
+
+
+class StereoSession(ModelMetadata):
     """Loads and checks an RRESM ONNX graph; ``run`` is safe to call from many threads at once.
 
     ``io_binding`` (default: on when the session runs on CUDA or TensorRT) runs through an onnxruntime IOBinding:
@@ -171,12 +189,9 @@ class StereoSession:
         self._output_device = ("cuda", device_id) if first in _CUDA_DEVICE_PROVIDERS else ("cpu", 0)
         self._check_contract()
         self.metadata: Mapping[str, str] = MappingProxyType(dict(self._session.get_modelmeta().custom_metadata_map))
-        self.pad_multiple = self._int_metadata("pad_multiple")
-        self.max_disparity = self._int_metadata("max_disparity")
-        for key, expected in (("input_color_order", "RGB"), ("input_range", "0..1")):
-            value = self.metadata.get(key)
-            if value is not None and value != expected:
-                raise ModelError(f"metadata {key} is {value!r}; this runtime feeds {expected!r}", self.path)
+        self.pad_multiple = int_metadata(self.metadata, "pad_multiple", self.path)
+        self.max_disparity = int_metadata(self.metadata, "max_disparity", self.path)
+        check_metadata(self.metadata, self.path)
 
     def _create(self, options: ort.SessionOptions, plan: ProviderPlan) -> ort.InferenceSession:
         """The session, with onnxruntime's own fallback off: it prints to stdout and, at run time, silently
@@ -205,13 +220,6 @@ class StereoSession:
                             _first_line(error))
                 return session
         raise ModelError(f"onnxruntime cannot load the model ({_first_line(error)})", self.path) from None
-    @property
-    def model_name(self) -> str | None:
-        return self.metadata.get("model_name")
-
-    @property
-    def model_version(self) -> str | None:
-        return self.metadata.get("model_version")
 
     def _check_contract(self) -> None:
         inputs = {i.name: i for i in self._session.get_inputs()}
@@ -224,18 +232,6 @@ class StereoSession:
             _check_arg(inputs[name], channels=3, path=self.path)
         _check_arg(outputs[OUTPUT_NAME], channels=1, path=self.path)
 
-    def _int_metadata(self, key: str) -> int:
-        raw = self.metadata.get(key)
-        if raw is None:
-            raise ModelError(f"metadata {key} is missing", self.path)
-        try:
-            value = int(raw)
-        except ValueError:
-            raise ModelError(f"metadata {key} must be an integer, got {raw!r}", self.path) from None
-        if value < 1:
-            raise ModelError(f"metadata {key} must be positive, got {value}", self.path)
-        return value
-
     def warmup(self, height: int, width: int) -> None:
         """One run at this (padded) network size, so the first real frame does not pay for allocation, cuDNN's
         algorithm search or a TensorRT engine build at that shape. Without it the first ``run`` pays instead."""
@@ -244,13 +240,7 @@ class StereoSession:
 
     def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """N x 3 x H x W float32 RGB [0, 1] pair -> N x 1 x H x W float32 disparity."""
-        for name, x in (("left", left), ("right", right)):
-            if x.dtype != np.float32 or x.ndim != 4 or x.shape[1] != 3:
-                raise InferenceError(f"{name} must be float32 N x 3 x H x W, got {x.dtype} {x.shape}")
-            if x.shape[2] % self.pad_multiple or x.shape[3] % self.pad_multiple:
-                raise InferenceError(f"{name} H and W must be multiples of {self.pad_multiple}, got {x.shape}")
-        if left.shape != right.shape:
-            raise InferenceError(f"left {left.shape} and right {right.shape} differ")
+        check_pair(left, right, self.pad_multiple)
         try:
             if self.io_binding:
                 disparity = self._run_with_iobinding(left, right)
@@ -273,6 +263,63 @@ class StereoSession:
         binding.bind_output(OUTPUT_NAME, *self._output_device)
         self._session.run_with_iobinding(binding)
         return binding.copy_outputs_to_cpu()[0]
+
+
+def open_session(
+    path: str | Path,
+    providers: str | Sequence[ProviderSpec] = "auto",
+    intra_op_threads: int | None = None,
+    *,
+    trt_fp16_enable: bool = True,
+    trt_engine_cache_path: str | Path | None = None,
+    io_binding: bool | None = None,
+):
+    """The session ``providers`` asks for: ``"openvino"`` / ``"openvino-bf16"`` an ``OpenVINOSession`` (OpenVINO's
+    CPU runtime in f32 / bf16, ``intra_op_threads`` its thread count), anything else a ``StereoSession``."""
+    if isinstance(providers, str) and providers.lower() in OPENVINO_PROVIDERS:
+        from .openvino_session import OpenVINOSession
+
+        misplaced = [name for name, given in (("trt_fp16_enable", not trt_fp16_enable),
+                                              ("trt_engine_cache_path", trt_engine_cache_path is not None),
+                                              ("io_binding", bool(io_binding))) if given]
+        if misplaced:
+            raise ProviderError(f"{', '.join(misplaced)} apply to onnxruntime's GPU providers, not to {providers}")
+        return OpenVINOSession(path, OPENVINO_PROVIDERS[providers.lower()], threads=intra_op_threads)
+    return StereoSession(path, providers, intra_op_threads, trt_fp16_enable=trt_fp16_enable,
+                         trt_engine_cache_path=trt_engine_cache_path, io_binding=io_binding)
+
+
+def check_pair(left: np.ndarray, right: np.ndarray, pad_multiple: int) -> None:
+    """A network input pair as the graph contract wants it, or an InferenceError saying what is wrong."""
+    for name, x in (("left", left), ("right", right)):
+        if x.dtype != np.float32 or x.ndim != 4 or x.shape[1] != 3:
+            raise InferenceError(f"{name} must be float32 N x 3 x H x W, got {x.dtype} {x.shape}")
+        if x.shape[2] % pad_multiple or x.shape[3] % pad_multiple:
+            raise InferenceError(f"{name} H and W must be multiples of {pad_multiple}, got {x.shape}")
+    if left.shape != right.shape:
+        raise InferenceError(f"left {left.shape} and right {right.shape} differ")
+
+
+def int_metadata(metadata: Mapping[str, str], key: str, path: Path) -> int:
+    """A positive integer from the graph's metadata, or a ModelError naming the file."""
+    raw = metadata.get(key)
+    if raw is None:
+        raise ModelError(f"metadata {key} is missing", path)
+    try:
+        value = int(raw)
+    except ValueError:
+        raise ModelError(f"metadata {key} must be an integer, got {raw!r}", path) from None
+    if value < 1:
+        raise ModelError(f"metadata {key} must be positive, got {value}", path)
+    return value
+
+
+def check_metadata(metadata: Mapping[str, str], path: Path) -> None:
+    """The input convention the graph declares must be the one this runtime feeds."""
+    for key, expected in (("input_color_order", "RGB"), ("input_range", "0..1")):
+        value = metadata.get(key)
+        if value is not None and value != expected:
+            raise ModelError(f"metadata {key} is {value!r}; this runtime feeds {expected!r}", path)
 
 
 def _check_file(path: Path) -> None:

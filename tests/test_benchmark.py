@@ -30,7 +30,9 @@ def test_json_structure(report):
     assert data["matmul_gflops"]["median"] > 0 and data["machine"]["physical_cores"] >= 1
     paths = {r["path"] for r in data["results"]}
     # The shipped graph carries the optimize rewrites already (the export applies them): no ort-fp32-opt row.
-    assert paths == {"ort-fp32", "torch-fp32", "sgbm"}
+    from rresm_infer.benchmark import openvino_rows
+
+    assert paths == {"ort-fp32", "torch-fp32", "sgbm", *(name for _, name in openvino_rows())}
     assert {tuple(r["size"]) for r in data["results"]} == {(64, 96), (96, 128)}
     for r in data["results"]:
         assert set(r["stages_ms"]) == set(STAGES)
@@ -85,11 +87,12 @@ def _conv_transpose_model():
 
 
 def test_opt_row_only_for_a_graph_with_something_to_rewrite(tmp_path):
-    from rresm_infer.benchmark import available_rows
+    from rresm_infer.benchmark import available_rows, openvino_rows
 
     plain = tmp_path / "plain.onnx"
     onnx.save(_conv_transpose_model(), str(plain))
-    assert [r.name for r in available_rows(plain, None, (), tmp_path, 1)] == ["ort-fp32", "ort-fp32-opt", "sgbm"]
+    ov = [name for _, name in openvino_rows()]
+    assert [r.name for r in available_rows(plain, None, (), tmp_path, 1)] == ["ort-fp32", "ort-fp32-opt", *ov, "sgbm"]
 
 
 def test_flops_count_a_subpixel_rewrite_as_its_conv_transpose():
@@ -106,12 +109,28 @@ def test_flops_count_a_subpixel_rewrite_as_its_conv_transpose():
 
 
 def test_each_int8_file_gets_its_own_row(tmp_path):
-    from rresm_infer.benchmark import available_rows
+    from rresm_infer.benchmark import available_rows, openvino_rows
 
     model = Path(__file__).resolve().parents[1] / "models" / "rresm_default.onnx"
     a, b = tmp_path / "int8.onnx", tmp_path / "int8-ff.onnx"
     one = [r.name for r in available_rows(model, None, (a,), tmp_path, 1)]
     two = {r.name: r for r in available_rows(model, None, (a, b), tmp_path, 1)}
-    assert one == ["ort-fp32", "ort-int8", "sgbm"]  # the shipped graph has nothing left to optimise
+    ov = [name for _, name in openvino_rows()]
+    ov_int8 = ["ov-int8"] if ov else []  # OpenVINO runs the int8 file too, right after its fp32 row
+    assert one == ["ort-fp32", "ort-int8", *ov[:1], *ov_int8, *ov[1:], "sgbm"]  # nothing left to optimise
     assert [n for n in two if n.startswith("ort-int8")] == ["ort-int8:int8", "ort-int8:int8-ff"]
     assert two["ort-int8:int8-ff"].model == str(b)
+    if ov:
+        assert two["ov-int8:int8-ff"].model == str(b) and two["ov-int8:int8-ff"].kind == "openvino"
+
+
+def test_openvino_rows_follow_what_is_installed(monkeypatch):
+    import sys
+
+    from rresm_infer.benchmark import openvino_rows
+
+    monkeypatch.setitem(sys.modules, "openvino", None)  # import openvino now raises ImportError
+    assert openvino_rows() == []
+    monkeypatch.undo()
+    pytest.importorskip("openvino")
+    assert openvino_rows()[0] == ("openvino", "ov-fp32")

@@ -46,19 +46,32 @@ def test_warmup_runs(model_factory):
     StereoSession(model_factory(c=1.0)).warmup(32, 40)
 
 
-@pytest.mark.parametrize(
-    "kwargs, fragment",
-    [
-        (dict(input_names=("l", "r")), "expected ['left', 'right']"),
-        (dict(output_name="disp"), "expected 'disparity'"),
-        (dict(output_rank=3), "rank 4"),
-        (dict(input_type=TensorProto.DOUBLE), "float32"),
-        (dict(metadata={"pad_multiple": None}), "pad_multiple is missing"),
-        (dict(metadata={"max_disparity": "lots"}), "max_disparity must be an integer"),
-        (dict(metadata={"pad_multiple": "0"}), "must be positive"),
-        (dict(metadata={"input_color_order": "BGR"}), "input_color_order"),
-    ],
-)
+# Graphs that break the contract, and what the one-line ModelError must say (shared with test_openvino_session).
+CONTRACT_CASES = [
+    (dict(input_names=("l", "r")), "expected ['left', 'right']"),
+    (dict(output_name="disp"), "expected 'disparity'"),
+    (dict(output_rank=3), "rank 4"),
+    (dict(input_type=TensorProto.DOUBLE), "float32"),
+    (dict(metadata={"pad_multiple": None}), "pad_multiple is missing"),
+    (dict(metadata={"max_disparity": "lots"}), "max_disparity must be an integer"),
+    (dict(metadata={"pad_multiple": "0"}), "must be positive"),
+    (dict(metadata={"input_color_order": "BGR"}), "input_color_order"),
+]
+
+
+def bad_model_files(folder, good: bytes) -> list:
+    """A missing, an empty, a truncated and a non-ONNX model file."""
+    paths = []
+    for name, data in {"missing.onnx": None, "empty.onnx": b"", "truncated.onnx": good[: len(good) // 2],
+                       "text.onnx": b"this is not an onnx model at all, just some text\n" * 4}.items():
+        p = folder / name
+        if data is not None:
+            p.write_bytes(data)
+        paths.append(p)
+    return paths
+
+
+@pytest.mark.parametrize("kwargs, fragment", CONTRACT_CASES)
 def test_contract_violations(model_factory, kwargs, fragment):
     path = model_factory(**kwargs)
     with pytest.raises(ModelError) as e:
@@ -68,20 +81,10 @@ def test_contract_violations(model_factory, kwargs, fragment):
 
 
 def test_bad_files(tmp_path, model_factory):
-    good = model_factory(c=1.0).read_bytes()
-    cases = {
-        "missing.onnx": None,
-        "empty.onnx": b"",
-        "truncated.onnx": good[: len(good) // 2],
-        "text.onnx": b"this is not an onnx model at all, just some text\n" * 4,
-    }
-    for name, data in cases.items():
-        p = tmp_path / name
-        if data is not None:
-            p.write_bytes(data)
+    for p in bad_model_files(tmp_path, model_factory(c=1.0).read_bytes()):
         with pytest.raises(ModelError) as e:
             StereoSession(p)
-        assert str(e.value).startswith(f"{p}: ") and "\n" not in str(e.value), name
+        assert str(e.value).startswith(f"{p}: ") and "\n" not in str(e.value), p.name
 
 
 def test_explicit_cuda_without_cuda_is_a_provider_error(model_factory):

@@ -1,0 +1,131 @@
+"""The OpenVINO path: same contract and errors as the onnxruntime session, same disparities in f32."""
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rresm_infer.errors import InferenceError, ModelError, ProviderError
+from rresm_infer.session import open_session
+
+ov = pytest.importorskip("openvino", reason="OpenVINO is not installed (the dev extra installs it)")
+
+from rresm_infer.openvino_session import OpenVINOSession  # noqa: E402
+from test_session import CONTRACT_CASES, bad_model_files  # noqa: E402
+
+SAMPLE = Path(__file__).resolve().parents[1] / "examples" / "sample"
+HAS_BF16 = "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+
+
+def batch(seed, h=16, w=24):
+    return np.random.default_rng(seed).random((1, 3, h, w), dtype=np.float32)
+
+
+def test_runs_the_known_function(model_factory):
+    s = OpenVINOSession(model_factory(a=3.0, b=-2.0, c=0.5))
+    left, right = batch(0), batch(1)
+    out = s.run(left, right)
+    assert out.shape == (1, 1, 16, 24) and out.dtype == np.float32
+    np.testing.assert_allclose(out[0, 0], 3.0 * left[0, 0] - 2.0 * right[0, 0] + 0.5, rtol=1e-5, atol=1e-6)
+    assert s.pad_multiple == 8 and s.max_disparity == 192
+    assert s.model_name == "toy" and s.metadata["training_data"] == "none"
+    assert s.providers[0].startswith("OpenVINO-") and s.providers[0].endswith("-CPU-f32")
+
+
+def test_open_session_dispatches_on_the_provider(model_factory):
+    path = model_factory(c=1.0)
+    assert isinstance(open_session(path, "openvino"), OpenVINOSession)
+    assert type(open_session(path, "cpu")).__name__ == "StereoSession"
+    with pytest.raises(ProviderError, match="io_binding"):
+        open_session(path, "openvino", io_binding=True)
+    with pytest.raises(ProviderError, match="trt_engine_cache_path"):
+        open_session(path, "openvino", trt_engine_cache_path="/tmp/x")
+    with pytest.raises(ProviderError, match="unknown OpenVINO precision"):
+        OpenVINOSession(path, precision="fp8")
+
+
+def test_missing_openvino_is_one_line_with_the_fix(model_factory, monkeypatch):
+    monkeypatch.setitem(sys.modules, "openvino", None)  # import openvino now raises ImportError
+    with pytest.raises(ProviderError) as e:
+        open_session(model_factory(c=1.0), "openvino")
+    assert "pip install 'rresm-infer[openvino]'" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_shapes_and_types_are_refused_before_openvino(model_factory):
+    s = OpenVINOSession(model_factory(c=1.0))
+    with pytest.raises(InferenceError, match="multiples of 8"):
+        s.run(batch(0, 15, 24), batch(1, 15, 24))
+    with pytest.raises(InferenceError, match="float32"):
+        s.run(batch(0).astype(np.float64), batch(1))
+    with pytest.raises(InferenceError, match="differ"):
+        s.run(batch(0), batch(1, 24, 24))
+
+
+@pytest.mark.parametrize("kwargs, fragment", CONTRACT_CASES)
+def test_contract_violations(model_factory, kwargs, fragment):
+    path = model_factory(**kwargs)
+    with pytest.raises(ModelError) as e:
+        OpenVINOSession(path)
+    assert fragment in str(e.value)
+    assert str(e.value).startswith(f"{path}: ") and "\n" not in str(e.value)
+
+
+def test_bad_files(tmp_path, model_factory):
+    for p in bad_model_files(tmp_path, model_factory(c=1.0).read_bytes()):
+        with pytest.raises(ModelError) as e:
+            OpenVINOSession(p)
+        assert str(e.value).startswith(f"{p}: ") and "\n" not in str(e.value), p.name
+
+
+def test_concurrent_runs_match_serial_and_reuse_requests(model_factory):
+    s = OpenVINOSession(model_factory(a=2.0, b=1.0))
+    inputs = [(batch(2 * i), batch(2 * i + 1)) for i in range(8)]
+    serial = [s.run(l, r) for l, r in inputs]
+    got: list = [None] * len(inputs)
+
+    def work(i):
+        for _ in range(5):
+            got[i] = s.run(*inputs[i])
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(inputs))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for a, b in zip(serial, got):
+        np.testing.assert_array_equal(a, b)
+    ((compiled, requests),) = s._compiled.values()  # one shape, one compile
+    assert 1 <= requests.qsize() <= len(inputs)  # requests are pooled, at most one per concurrent caller
+
+
+def test_shipped_model_matches_onnxruntime_on_the_sample():
+    """f32 through OpenVINO gives onnxruntime's disparities (measured: mean 5e-5 px, max 3e-3 px); bf16 is a
+    different precision (mean 0.06 px here: the bf16 rounding of a ~40 px disparity alone is 0.05 px)."""
+    from rresm_infer import DepthEstimator
+
+    calib = SAMPLE / "endoscope_calibration.yaml"
+    pair = (SAMPLE / "left.png", SAMPLE / "right.png")
+    ref = DepthEstimator(calibration=calib, providers="cpu").predict(*pair)
+    f32 = DepthEstimator(calibration=calib, providers="openvino").predict(*pair)
+    diff = np.abs(f32.disparity - ref.disparity)[ref.valid]
+    assert diff.mean() < 1e-3 and diff.max() < 0.05
+    assert np.array_equal(f32.valid, ref.valid) or np.mean(f32.valid != ref.valid) < 1e-4
+    if HAS_BF16:
+        bf16 = DepthEstimator(calibration=calib, providers="openvino-bf16").predict(*pair)
+        change = np.abs(bf16.disparity - ref.disparity)[ref.valid].mean()
+        assert 1e-3 < change < 0.1, change  # really bf16, and still close
+
+
+def test_real_pairs_change_by_runtime(shared_data):
+    """The README's precision figures: OpenVINO f32 equals onnxruntime on the real pairs; bf16 moves them by the
+    order of its output rounding (measured 0.066 px Middlebury, 0.133 px SCARED d1k1)."""
+    from rresm_infer.quantize import disparity_change
+    from rresm_infer.session import default_model_path
+
+    model = default_model_path()
+    f32 = disparity_change(model, model, shared_data, providers="openvino")
+    assert f32 and all(r["mean_px"] < 1e-3 and r["max_px"] < 0.1 for r in f32), f32
+    if HAS_BF16:
+        bf16 = disparity_change(model, model, shared_data, providers="openvino-bf16")
+        assert all(0.02 < r["mean_px"] < 0.2 for r in bf16), bf16
