@@ -8,14 +8,16 @@ it the bf16 rounding of the output disparity itself: 8 bits of mantissa are 0.25
 
 Same contract and checks as ``StereoSession`` (inputs ``left``/``right`` float32 [N, 3, H, W], output
 ``disparity``, metadata ``pad_multiple`` and ``max_disparity``). The graph is compiled once per input shape (a
-static shape lets the plugin pick its kernels; a stream keeps one shape) and ``run`` is safe from many threads:
-each call takes an inference request of its own from a per-shape pool.
+static shape lets the plugin pick its kernels; a stream keeps one shape; the ``MAX_COMPILED_SHAPES`` most recently
+used stay compiled) and ``run`` is safe from many threads: each call takes an inference request of its own from a
+per-shape pool.
 """
 from __future__ import annotations
 
 import logging
 import queue
 import threading
+from collections import OrderedDict
 from collections.abc import Mapping
 from pathlib import Path
 from types import MappingProxyType
@@ -29,6 +31,9 @@ from .session import (INPUT_NAMES, OUTPUT_NAME, ModelMetadata, _check_file, _fir
 log = logging.getLogger(__name__)
 
 PRECISIONS = ("f32", "bf16")
+# Input shapes kept compiled at once; each holds the plugin's kernels and buffers (1-2 GB at 1024x1280), so a
+# caller that feeds many sizes (a folder of mixed images) drops the least recently used instead of growing.
+MAX_COMPILED_SHAPES = 4
 
 
 def _openvino():
@@ -73,7 +78,7 @@ class OpenVINOSession(ModelMetadata):
         self.max_disparity = int_metadata(self.metadata, "max_disparity", self.path)
         check_metadata(self.metadata, self.path)
         self._lock = threading.Lock()
-        self._compiled: dict[tuple[int, ...], tuple[object, queue.SimpleQueue]] = {}
+        self._compiled: OrderedDict[tuple[int, ...], tuple[object, queue.SimpleQueue]] = OrderedDict()
 
     def _check_contract(self) -> None:
         inputs = {i.get_any_name(): i for i in self._model.inputs}
@@ -94,11 +99,15 @@ class OpenVINOSession(ModelMetadata):
     def _compiled_for(self, shape: tuple[int, ...]):
         with self._lock:  # one compile per shape, even when many threads bring a new shape at once
             entry = self._compiled.get(shape)
-            if entry is None:
+            if entry is not None:
+                self._compiled.move_to_end(shape)
+            else:
                 model = self._model.clone()
                 model.reshape({name: list(shape) for name in INPUT_NAMES})
                 entry = (self._core.compile_model(model, "CPU", self._config), queue.SimpleQueue())
                 self._compiled[shape] = entry
+                if len(self._compiled) > MAX_COMPILED_SHAPES:  # a run still using the evicted one keeps it alive
+                    self._compiled.popitem(last=False)
                 log.info("%s: compiled for %s on %s", self.path, "x".join(map(str, shape)), self.providers[0])
             return entry
 

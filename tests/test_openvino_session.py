@@ -99,6 +99,17 @@ def test_concurrent_runs_match_serial_and_reuse_requests(model_factory):
     assert 1 <= requests.qsize() <= len(inputs)  # requests are pooled, at most one per concurrent caller
 
 
+def test_compiled_shapes_are_bounded_least_recently_used_first(model_factory, monkeypatch):
+    from rresm_infer import openvino_session
+
+    monkeypatch.setattr(openvino_session, "MAX_COMPILED_SHAPES", 2)
+    s = OpenVINOSession(model_factory(a=1.0))
+    for h in (8, 16, 8, 24):  # 8 is used again before 24 arrives, so 16 is the one dropped
+        left = batch(h, h, 16)
+        np.testing.assert_allclose(s.run(left, batch(1, h, 16))[0, 0], left[0, 0], rtol=1e-6)
+    assert [shape[2] for shape in s._compiled] == [8, 24]
+
+
 def test_shipped_model_matches_onnxruntime_on_the_sample():
     """f32 through OpenVINO gives onnxruntime's disparities (measured: mean 5e-5 px, max 3e-3 px); bf16 is a
     different precision (mean 0.06 px here: the bf16 rounding of a ~40 px disparity alone is 0.05 px)."""
