@@ -49,9 +49,14 @@ def deployed_parameter_count(model: RRESM) -> int:
     return sum(p.numel() for name, p in model.named_parameters() if not name.startswith("head0."))
 
 
-def export_model(model: RRESM, path: str | Path, metadata: dict[str, str], sample_size: tuple[int, int] | None = None) -> onnx.ModelProto:
+def export_model(model: RRESM, path: str | Path, metadata: dict[str, str], sample_size: tuple[int, int] | None = None,
+                 rewrites: bool = True) -> onnx.ModelProto:
     """Trace ``model`` to ``path`` with dynamic N, H, W; then add metadata, apply ``rresm_infer.optimize``'s rewrites
-    (the same numbers, computed the way onnxruntime's CPU provider runs fastest) and check the contract."""
+    (the same numbers, computed the way onnxruntime's CPU provider runs fastest) and check the contract.
+
+    ``rewrites=False`` writes the traced graph as it is, for runtimes with kernels of their own for what the rewrites
+    replace: OpenVINO runs the plain graph's ConvTranspose3d 1.2-1.5x faster than the sub-pixel Conv onnxruntime
+    needs (whose zero-padded kernel has 2.4x the multiply-adds)."""
     path = Path(path)
     multiple = model.config.pad_multiple
     h, w = sample_size or (2 * multiple, 7 * multiple)
@@ -68,7 +73,8 @@ def export_model(model: RRESM, path: str | Path, metadata: dict[str, str], sampl
     tmp.unlink()
     for key, value in metadata.items():
         graph.metadata_props.append(onnx.StringStringEntryProto(key=key, value=str(value)))
-    graph, _ = optimize_model(graph)
+    if rewrites:
+        graph, _ = optimize_model(graph)
     check_graph(graph)
     tmp_final = path.with_suffix(".part")
     onnx.save(graph, str(tmp_final))
@@ -148,6 +154,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("checkpoint", help=".pt with {config, state_dict} (train.py's model.pt)")
     p.add_argument("--out", required=True)
     p.add_argument("--version", default="0.1.0")
+    p.add_argument("--plain", action="store_true",
+                   help="skip rresm_infer.optimize's rewrites: the graph for OpenVINO (models/rresm_default_openvino.onnx)")
     p.add_argument("--verify", action="store_true",
                    help="parity against PyTorch on random pairs at two sizes and on the real pair of --real")
     p.add_argument("--real", default=str(Path(__file__).resolve().parents[1].parent / "shared" / "data" /
@@ -156,7 +164,8 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     ckpt = load_checkpoint(args.checkpoint)
     model = build_model(ckpt).eval()
-    graph = export_model(model, args.out, checkpoint_metadata(args.checkpoint, ckpt, args.version))
+    graph = export_model(model, args.out, checkpoint_metadata(args.checkpoint, ckpt, args.version),
+                         rewrites=not args.plain)
     size, params = Path(args.out).stat().st_size, deployed_parameter_count(model)
     print(f"wrote {args.out}: {size / 1e6:.2f} MB, {params} deployed parameters ({size / (4 * params):.3f} x 4 B each), "
           f"{len(graph.graph.node)} nodes")

@@ -71,9 +71,10 @@ def validation_curve(log_csv: Path) -> dict:
             "validation": curve}
 
 
-def build_card(ckpt_path: Path, onnx_path: Path, log_csv: Path | None, evals: dict[str, Path], note: str,
+def build_card(ckpt_path: Path, onnx_path: Path | list[Path], log_csv: Path | None, evals: dict[str, Path], note: str,
                reproduce: dict[str, str] | None = None, wall_seconds: float | None = None,
                compare: dict[str, Path] | None = None) -> dict:
+    onnx_paths = onnx_path if isinstance(onnx_path, list) else [onnx_path]  # the graph for each runtime
     ckpt = load_checkpoint(ckpt_path)
     config = RRESMConfig.from_dict(ckpt["config"])
     model = RRESM(config)
@@ -94,7 +95,7 @@ def build_card(ckpt_path: Path, onnx_path: Path, log_csv: Path | None, evals: di
             "inputs": "left, right: float32 [N, 3, H, W], RGB in [0, 1], H and W multiples of pad_multiple",
             "output": "disparity: float32 [N, 1, H, W], pixels, left view",
         },
-        "files": {p.name: {"sha256": file_sha256(p), "bytes": p.stat().st_size} for p in (onnx_path, ckpt_path)},
+        "files": {p.name: {"sha256": file_sha256(p), "bytes": p.stat().st_size} for p in (*onnx_paths, ckpt_path)},
         "metrics": {name: json.loads(Path(path).read_text()) for name, path in evals.items()},
         # Which config ships: the other configs' runs under the same command, beside this one's curve.
         "config_comparison": {name: validation_curve(path) for name, path in {
@@ -109,7 +110,8 @@ def build_card(ckpt_path: Path, onnx_path: Path, log_csv: Path | None, evals: di
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True, type=Path)
-    p.add_argument("--onnx", required=True, type=Path)
+    p.add_argument("--onnx", required=True, type=Path, action="append",
+                   help="an exported graph of the checkpoint (repeatable: one per runtime)")
     p.add_argument("--log", type=Path, default=None)
     p.add_argument("--eval", action="append", default=[], help="name=path/to/summary.json (rresm-eval output)")
     p.add_argument("--reproduce", action="append", default=[], help="name=command that reproduces a metric or file")

@@ -11,7 +11,8 @@ Paths (rows), each through the same SDK pipeline (rectify -> pre-process -> infe
   torch-fp32        PyTorch eager on the same weights (only where torch imports and the weights are known:
                     --checkpoint, or the random-weight graph this command exports itself when no model exists)
   ov-fp32, ov-bf16  the model through OpenVINO's CPU runtime in f32 and bf16 (``providers="openvino"`` and
-                    ``"openvino-bf16"``; only where OpenVINO imports, bf16 only where the CPU supports it)
+                    ``"openvino-bf16"``; only where OpenVINO imports, bf16 only where the CPU supports it), from
+                    ``<model stem>_openvino.onnx`` (the same weights exported --plain) where that file exists
   ov-int8           each --int8 file through OpenVINO (``providers="openvino"`` with that file as the model)
   sgbm              OpenCV StereoSGBM 3-way, 192 disparities (classical reference; no network pre-processing)
 
@@ -298,8 +299,10 @@ def available_rows(model: Path, checkpoint: Path | None, int8: tuple[Path, ...],
     for path in int8:  # several int8 variants (e.g. with more layers kept float) each get their own row
         name = "ort-int8" if len(int8) == 1 else f"ort-int8:{path.stem}"
         rows.append(RowSpec(name, "onnx", str(path), threads=threads))
+    # OpenVINO runs the graph exported for it (export_onnx --plain, <stem>_openvino.onnx) where one lies beside.
+    ov_model = model.with_name(f"{model.stem}_openvino.onnx")
     for kind, name in openvino_rows():
-        rows.append(RowSpec(name, kind, str(model), threads=threads))
+        rows.append(RowSpec(name, kind, str(ov_model if ov_model.is_file() else model), threads=threads))
         if kind == "openvino":  # OpenVINO runs the QDQ files too (its own int8 kernels, f32 between them)
             rows += [RowSpec("ov-int8" if len(int8) == 1 else f"ov-int8:{path.stem}", kind, str(path),
                              threads=threads) for path in int8]

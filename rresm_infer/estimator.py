@@ -137,7 +137,7 @@ class DepthEstimator:
         if focal_px is not None and (focal_px <= 0 or baseline_mm <= 0):  # type: ignore[operator]
             raise ValueError("focal_px and baseline_mm must be positive")
         self.focal_px, self.baseline_mm = focal_px, baseline_mm
-        self.model_path = Path(model) if model is not None else default_model_path()
+        self.model_path = Path(model) if model is not None else default_model_path(providers)
         self.session = open_session(
             self.model_path, providers=providers, intra_op_threads=intra_op_threads,
             trt_fp16_enable=trt_fp16_enable, trt_engine_cache_path=trt_engine_cache_path, io_binding=io_binding,

@@ -347,6 +347,9 @@ def _first_line(e: BaseException) -> str:
 
 DEFAULT_MODEL_FILE = "rresm_default.onnx"
 DEFAULT_MODEL_CARD = "rresm_default.json"
+# The same weights exported without rresm_infer.optimize's rewrites (export_onnx --plain): OpenVINO has its own 3-D
+# transposed-convolution kernels and runs this graph faster than the one rewritten for onnxruntime.
+DEFAULT_OPENVINO_MODEL_FILE = "rresm_default_openvino.onnx"
 
 
 def models_folder() -> Path:
@@ -362,10 +365,14 @@ def models_folder() -> Path:
     return folder if folder.is_dir() else fallback
 
 
-def default_model_path() -> Path:
-    """The default model, checked against the sha256 and size in its model card."""
+def default_model_path(providers: str | Sequence[ProviderSpec] = "auto") -> Path:
+    """The default model for ``providers``, checked against the sha256 and size in its model card: the OpenVINO
+    graph for ``"openvino"``/``"openvino-bf16"`` where it is installed, else the onnxruntime one."""
     folder = models_folder()
     onnx_path, card_path = folder / DEFAULT_MODEL_FILE, folder / DEFAULT_MODEL_CARD
+    if isinstance(providers, str) and providers.lower() in OPENVINO_PROVIDERS and (
+            folder / DEFAULT_OPENVINO_MODEL_FILE).is_file():
+        onnx_path = folder / DEFAULT_OPENVINO_MODEL_FILE
     if not onnx_path.is_file():
         raise ModelError(
             f"no default model is installed (expected {DEFAULT_MODEL_FILE}); give a model path (--model)", folder

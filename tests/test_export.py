@@ -10,7 +10,7 @@ from export.config import get_config
 from export.export_onnx import (check_graph, checkpoint_metadata, deployed_parameter_count, export_model, parity,
                                 real_pair)
 from export.rresm import RRESM
-from export.train import file_sha256
+from export.train import file_sha256, load_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -87,6 +87,21 @@ def test_checker_rejects_control_flow():
         check_graph(onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", 17)]))
 
 
+def test_plain_export_keeps_the_traced_graph(exported, tmp_path):
+    """--plain (the OpenVINO graph): the ConvTranspose3d as traced, no rewrites recorded, the same disparities."""
+    model, rewritten_path, rewritten, ckpt_path = exported
+    ckpt = load_checkpoint(ckpt_path)
+    plain = export_model(model, tmp_path / "plain.onnx", checkpoint_metadata(ckpt_path, ckpt, "0.0.test"), rewrites=False)
+    def transposed(graph):  # the hourglass's two ConvTranspose3d, besides the 2-D ones that stay in both
+        return sum(n.op_type == "ConvTranspose" for n in graph.graph.node)
+
+    assert transposed(plain) == transposed(rewritten) + 2
+    assert "graph_rewrites" not in {e.key for e in plain.metadata_props}
+    rng = np.random.default_rng(1)
+    pair = tuple(rng.random((1, 3, 96, 160), dtype=np.float32) for _ in range(2))
+    assert max(parity(model, tmp_path / "plain.onnx", [pair])) <= 1e-3
+
+
 def test_model_card_is_what_the_runtime_verifies(exported, tmp_path):
     """The card the training side writes is the one the runtime checks the default model against."""
     import hashlib
@@ -98,8 +113,12 @@ def test_model_card_is_what_the_runtime_verifies(exported, tmp_path):
     model, onnx_path, _, ckpt_path = exported
     summary = tmp_path / "summary.json"
     summary.write_text(json.dumps({"model": {"epe": 1.5}, "sgbm_filled": {"epe": 2.0}}))
-    card = build_card(ckpt_path, onnx_path, None, {"synthetic": summary}, "test", {"synthetic": "rresm-eval ..."}, 12.0)
+    second = tmp_path / "model_openvino.onnx"  # a graph per runtime: each gets its own entry
+    second.write_bytes(onnx_path.read_bytes()[:-1] + b"\x00")
+    card = build_card(ckpt_path, [onnx_path, second], None, {"synthetic": summary}, "test",
+                      {"synthetic": "rresm-eval ..."}, 12.0)
     assert card["files"][onnx_path.name]["sha256"] == hashlib.sha256(onnx_path.read_bytes()).hexdigest()
+    assert card["files"][second.name]["sha256"] == hashlib.sha256(second.read_bytes()).hexdigest()
     assert card["parameters"]["deployed"] == deployed_parameter_count(model)
     assert card["parameters"]["total"] == sum(p.numel() for p in model.parameters())
     assert card["metrics"]["synthetic"]["sgbm_filled"]["epe"] == 2.0 and card["training"]["wall_seconds"] == 12.0

@@ -140,3 +140,14 @@ def test_real_pairs_change_by_runtime(shared_data):
     if HAS_BF16:
         bf16 = disparity_change(model, model, shared_data, providers="openvino-bf16")
         assert all(0.02 < r["mean_px"] < 0.2 for r in bf16), bf16
+
+
+def test_default_model_on_openvino_is_the_plain_graph_checked_against_the_card():
+    from rresm_infer.session import DEFAULT_MODEL_FILE, DEFAULT_OPENVINO_MODEL_FILE, default_model_path
+
+    path = default_model_path("openvino-bf16")  # verify_against_card runs inside: sha256 and size of this file
+    assert path.name == DEFAULT_OPENVINO_MODEL_FILE and default_model_path("cpu").name == DEFAULT_MODEL_FILE
+    s = OpenVINOSession(path)
+    assert s.metadata["source_checkpoint_sha256"] == OpenVINOSession(default_model_path("cpu")).metadata[
+        "source_checkpoint_sha256"]  # the same weights
+    assert "graph_rewrites" not in s.metadata
