@@ -118,7 +118,9 @@ def test_shipped_model_matches_onnxruntime_on_the_sample():
     calib = SAMPLE / "endoscope_calibration.yaml"
     pair = (SAMPLE / "left.png", SAMPLE / "right.png")
     ref = DepthEstimator(calibration=calib, providers="cpu").predict(*pair)
-    f32 = DepthEstimator(calibration=calib, providers="openvino").predict(*pair)
+    estimator = DepthEstimator(calibration=calib, providers="openvino")
+    assert estimator.model_path.name == "rresm_default_openvino.onnx"  # model=None: the graph exported for OpenVINO
+    f32 = estimator.predict(*pair)
     diff = np.abs(f32.disparity - ref.disparity)[ref.valid]
     assert diff.mean() < 1e-3 and diff.max() < 0.05
     assert np.array_equal(f32.valid, ref.valid) or np.mean(f32.valid != ref.valid) < 1e-4
