@@ -18,7 +18,7 @@ def report(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "bench.json"
     models = Path(__file__).resolve().parents[1] / "models"
     result = CliRunner().invoke(main, ["--model", str(models / "rresm_default.onnx"), "--checkpoint",
-                                       str(models / "rresm_default.pt"), "--sizes", "64x96,96x128", "--repeats", "2",
+                                       str(models / "rresm_default.pt"), "--sizes", "64x96,96x128", "--repeats", "3",
                                        "--json", str(out)])
     assert result.exit_code == 0, result.output
     return json.loads(out.read_text()), result.output
@@ -36,7 +36,7 @@ def test_json_structure(report):
     assert {tuple(r["size"]) for r in data["results"]} == {(64, 96), (96, 128)}
     for r in data["results"]:
         assert set(r["stages_ms"]) == set(STAGES)
-        assert r["total_ms"]["n"] == 2 and r["total_ms"]["min"] <= r["total_ms"]["median"] <= r["total_ms"]["max"]
+        assert r["total_ms"]["n"] == 3 and r["total_ms"]["min"] <= r["total_ms"]["median"] <= r["total_ms"]["max"]
         assert r["peak_rss_mb"] is not None and r["peak_rss_mb"] > 10
         if r["path"] == "sgbm":
             assert r["flops"] is None
@@ -53,7 +53,8 @@ def test_stage_times_sum_to_total(report):
         # "other" is defined as the remainder, so check it stays a remainder and not where the time goes.
         for run_total, parts in [(r["total_ms"]["median"], sum(r["stages_ms"][s]["median"] for s in STAGES))]:
             assert parts == pytest.approx(run_total, rel=0.15, abs=2.0)
-        # A few ms of slack: at toy sizes one scheduler hiccup on a loaded 2-core machine is that much.
+        # A few ms of slack: at toy sizes one scheduler hiccup on a loaded 2-core machine is that much (the median
+        # of 3 rounds lets one round have it).
         assert r["stages_ms"]["other"]["median"] <= max(5.0, 0.1 * r["total_ms"]["median"])
 
 
