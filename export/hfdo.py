@@ -77,7 +77,9 @@ class HFDO(nn.Module):
         self.proj = nn.Conv2d(channels, 1, 3, 1, 1, bias=False)
         self.act = nn.PReLU()
 
-    def forward(self, disparity: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+    def forward(self, disparity: torch.Tensor, context: torch.Tensor, offset: torch.Tensor | float = 0.0) -> torch.Tensor:
+        """``disparity + offset`` is D of Eq. 10; a caller that carries D centred (``DisparityHead.centred``) passes
+        the two apart, and the offset is added last, after the residual."""
         f = self.filter(self.inproj(context))  # [N, 32, H/4, W/4]
         f = F.interpolate(f, size=disparity.shape[-2:], mode="bilinear", align_corners=False)  # [N, 32, H, W]
-        return torch.relu(disparity + self.act(self.proj(f)))  # [N, 1, H, W]
+        return torch.relu(disparity + self.act(self.proj(f)) + offset)  # [N, 1, H, W]

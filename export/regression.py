@@ -33,15 +33,30 @@ class DisparityHead(nn.Module):
         self.register_buffer("smooth", (taps[:, None] * taps[None, :])[None, None], persistent=False)
 
     def forward(self, cost: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        centred, offset = self.centred(cost, size)
+        return centred + offset  # [N, 1, H, W]
+
+    def centred(self, cost: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The disparity as (D - m, m), m its per-image mean [N, 1, 1, 1]: the same map, carried centred.
+
+        The blur and the bilinear upsample have weights that sum to one, so they pass a constant through and
+        commute with subtracting it: exact in real arithmetic. Why: a runtime that runs this tail in bf16 (OpenVINO
+        on AMX) rounds each value to 8 bits of mantissa, a step of 0.5 px at 64-128 px but 1/16 px within 8 px of the
+        mean; HFDO adds m back last (measured, OpenVINO bf16: mean disparity change 0.065 / 0.133 px -> 0.047 /
+        0.042 px on Middlebury / SCARED d1k1; onnxruntime f32 moved by at most 2.3e-5 px).
+        """
         logits = self.head(cost)  # [N, 1, D, h, w]
         if self.mode == "full":
             logits = F.interpolate(logits, size=(self.max_disp, *size), mode="trilinear", align_corners=False)
             prob = torch.softmax(logits[:, 0], 1)  # [N, max_disp, H, W]
             values = torch.arange(self.max_disp, dtype=prob.dtype, device=prob.device)
-            return (prob * values.view(1, -1, 1, 1)).sum(1, keepdim=True)  # [N, 1, H, W]
+            disp = (prob * values.view(1, -1, 1, 1)).sum(1, keepdim=True)  # [N, 1, H, W]
+            offset = disp.mean((2, 3), keepdim=True)  # [N, 1, 1, 1]
+            return disp - offset, offset
         prob = torch.softmax(logits[:, 0], 1)  # [N, D, h, w]
         scale = self.max_disp / prob.shape[1]
         values = torch.arange(prob.shape[1], dtype=prob.dtype, device=prob.device) * scale
         disp = (prob * values.view(1, -1, 1, 1)).sum(1, keepdim=True)  # [N, 1, h, w], full-resolution pixels
-        disp = F.conv2d(F.pad(disp, (1, 1, 1, 1), mode="replicate"), self.smooth)  # [N, 1, h, w]
-        return F.interpolate(disp, size=size, mode="bilinear", align_corners=False)  # [N, 1, H, W]
+        offset = disp.mean((2, 3), keepdim=True)  # [N, 1, 1, 1]
+        disp = F.conv2d(F.pad(disp - offset, (1, 1, 1, 1), mode="replicate"), self.smooth)  # [N, 1, h, w]
+        return F.interpolate(disp, size=size, mode="bilinear", align_corners=False), offset  # [N, 1, H, W]

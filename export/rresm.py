@@ -48,11 +48,14 @@ class RRESM(nn.Module):
         features, context = self.feature(torch.cat([left, right], 0))  # [2N, C, H/4, W/4], [2N, 96, H/4, W/4]
         volume = build_gwc_volume(features[:n], features[n:], self.config.max_disparity // 4, self.config.groups)
         cost0, cost1 = self.aggregation(volume)  # [N, c, D, H/4, W/4] each
-        pred1 = self.head1(cost1, size)
-        refined = self.hfdo(pred1, context[:n]) if self.hfdo is not None else pred1
+        centred1, offset1 = self.head1.centred(cost1, size)  # pred1 - its mean, the mean (see DisparityHead.centred)
+        if self.hfdo is not None:
+            refined = self.hfdo(centred1, context[:n], offset1)
+        else:
+            refined = centred1 + offset1
         if not self.training:
             return refined
-        return Predictions(self.head0(cost0, size), pred1, refined)
+        return Predictions(self.head0(cost0, size), centred1 + offset1, refined)
 
     def train(self, mode: bool = True) -> "RRESM":
         super().train(mode)

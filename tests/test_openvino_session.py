@@ -112,7 +112,7 @@ def test_compiled_shapes_are_bounded_least_recently_used_first(model_factory, mo
 
 def test_shipped_model_matches_onnxruntime_on_the_sample():
     """f32 through OpenVINO gives onnxruntime's disparities (measured: mean 5e-5 px, max 3e-3 px); bf16 is a
-    different precision (mean 0.06 px here: the bf16 rounding of a ~40 px disparity alone is 0.05 px)."""
+    different precision, still within 0.1 px."""
     from rresm_infer import DepthEstimator
 
     calib = SAMPLE / "endoscope_calibration.yaml"
@@ -131,8 +131,9 @@ def test_shipped_model_matches_onnxruntime_on_the_sample():
 
 
 def test_real_pairs_change_by_runtime(shared_data):
-    """The README's precision figures: OpenVINO f32 equals onnxruntime on the real pairs; bf16 moves them by the
-    order of its output rounding (measured 0.066 px Middlebury, 0.133 px SCARED d1k1)."""
+    """The README's precision figures: OpenVINO f32 equals onnxruntime on the real pairs; bf16 moves them by
+    0.047 px on Middlebury and 0.042 px on SCARED d1k1 (0.065 / 0.133 before the regression tail was carried
+    centred on its mean), within issue 5's 0.1 px."""
     from rresm_infer.quantize import disparity_change
     from rresm_infer.session import default_model_path
 
@@ -141,7 +142,7 @@ def test_real_pairs_change_by_runtime(shared_data):
     assert f32 and all(r["mean_px"] < 1e-3 and r["max_px"] < 0.1 for r in f32), f32
     if HAS_BF16:
         bf16 = disparity_change(model, model, shared_data, providers="openvino-bf16")
-        assert all(0.02 < r["mean_px"] < 0.2 for r in bf16), bf16
+        assert all(0.01 < r["mean_px"] <= 0.1 for r in bf16), bf16
 
 
 def test_default_model_on_openvino_is_the_plain_graph_checked_against_the_card():

@@ -67,3 +67,32 @@ def test_full_mode_has_no_blur_and_no_state_dict_change():
     head = DisparityHead(4, 48, mode="full")
     assert "smooth" not in head.state_dict()
     assert set(DisparityHead(4, 48, mode="quarter").state_dict()) == set(head.state_dict())
+
+
+def test_centred_carries_the_same_map_minus_its_mean():
+    """centred() = (D - m, m) with m the mean of the 1/4 expectation (computed here by numpy), and D - m through
+    the blur and the upsample is the reference D minus m exactly: the tail's weights sum to one."""
+    rng = np.random.default_rng(3)
+    logits = rng.normal(0, 2, (12, 6, 9))
+    centred, offset = _head(logits, 48).centred(torch.zeros(1), (24, 36))
+    e = np.exp(logits - logits.max(0))
+    quarter = (e * (np.arange(12) * 4.0)[:, None, None]).sum(0) / e.sum(0)
+    assert offset.shape == (1, 1, 1, 1) and abs(offset.item() - quarter.mean()) < 1e-4
+    reference = _quarter_reference(logits, 48, (24, 36))
+    np.testing.assert_allclose(centred[0, 0].detach().numpy(), reference - quarter.mean(), atol=1e-4)
+    assert abs(float(centred.mean()) - 0.0) < 0.05 * float(np.abs(reference - quarter.mean()).mean())
+
+
+def test_hfdo_adds_the_offset_after_the_residual():
+    from export.hfdo import HFDO
+
+    torch.manual_seed(0)
+    hfdo = HFDO(8, 4).eval().double()
+    context = torch.randn(1, 8, 4, 6, dtype=torch.float64)
+    d = 30 + 5 * torch.randn(1, 1, 16, 24, dtype=torch.float64)
+    m = d.mean((2, 3), keepdim=True)
+    with torch.no_grad():
+        eq10 = torch.relu(d + hfdo.act(hfdo.proj(torch.nn.functional.interpolate(
+            hfdo.filter(hfdo.inproj(context)), size=(16, 24), mode="bilinear", align_corners=False))))
+        assert torch.allclose(hfdo(d - m, context, m), eq10, atol=1e-12)
+        assert torch.allclose(hfdo(d, context), eq10, atol=1e-12)
