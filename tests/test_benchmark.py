@@ -53,9 +53,9 @@ def test_stage_times_sum_to_total(report):
         # "other" is defined as the remainder, so check it stays a remainder and not where the time goes.
         for run_total, parts in [(r["total_ms"]["median"], sum(r["stages_ms"][s]["median"] for s in STAGES))]:
             assert parts == pytest.approx(run_total, rel=0.15, abs=2.0)
-        # A few ms of slack: at toy sizes one scheduler hiccup on a loaded 2-core machine is that much (the median
-        # of 3 rounds lets one round have it).
-        assert r["stages_ms"]["other"]["median"] <= max(5.0, 0.1 * r["total_ms"]["median"])
+        # A cost the stages miss shows in every round, so in the least 'other' of the rounds; a scheduler hiccup
+        # (at toy sizes a few ms on a 2-core machine, e.g. another runtime's worker threads still spinning) does not.
+        assert r["stages_ms"]["other"]["min"] <= max(5.0, 0.1 * r["total_ms"]["median"])
 
 
 def test_table_printed(report):
