@@ -1,4 +1,5 @@
-"""The OpenVINO path: same contract and errors as the onnxruntime session, same disparities in f32."""
+"""The OpenVINO path: same disparities in f32, bf16 within 0.1 px (the contract and bad-file cases run on both
+sessions in test_session.py)."""
 import sys
 import threading
 from pathlib import Path
@@ -6,13 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rresm_infer.errors import InferenceError, ModelError, ProviderError
+from rresm_infer.errors import InferenceError, ProviderError
 from rresm_infer.session import open_session
 
 ov = pytest.importorskip("openvino", reason="OpenVINO is not installed (the dev extra installs it)")
 
 from rresm_infer.openvino_session import OpenVINOSession  # noqa: E402
-from test_session import CONTRACT_CASES, bad_model_files  # noqa: E402
 
 SAMPLE = Path(__file__).resolve().parents[1] / "examples" / "sample"
 HAS_BF16 = "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
@@ -60,22 +60,6 @@ def test_shapes_and_types_are_refused_before_openvino(model_factory):
         s.run(batch(0).astype(np.float64), batch(1))
     with pytest.raises(InferenceError, match="differ"):
         s.run(batch(0), batch(1, 24, 24))
-
-
-@pytest.mark.parametrize("kwargs, fragment", CONTRACT_CASES)
-def test_contract_violations(model_factory, kwargs, fragment):
-    path = model_factory(**kwargs)
-    with pytest.raises(ModelError) as e:
-        OpenVINOSession(path)
-    assert fragment in str(e.value)
-    assert str(e.value).startswith(f"{path}: ") and "\n" not in str(e.value)
-
-
-def test_bad_files(tmp_path, model_factory):
-    for p in bad_model_files(tmp_path, model_factory(c=1.0).read_bytes()):
-        with pytest.raises(ModelError) as e:
-            OpenVINOSession(p)
-        assert str(e.value).startswith(f"{p}: ") and "\n" not in str(e.value), p.name
 
 
 def test_concurrent_runs_match_serial_and_reuse_requests(model_factory):

@@ -46,7 +46,7 @@ def test_warmup_runs(model_factory):
     StereoSession(model_factory(c=1.0)).warmup(32, 40)
 
 
-# Graphs that break the contract, and what the one-line ModelError must say (shared with test_openvino_session).
+# Graphs that break the contract, and what the one-line ModelError must say, for either runtime's session.
 CONTRACT_CASES = [
     (dict(input_names=("l", "r")), "expected ['left', 'right']"),
     (dict(output_name="disp"), "expected 'disparity'"),
@@ -59,32 +59,38 @@ CONTRACT_CASES = [
 ]
 
 
-def bad_model_files(folder, good: bytes) -> list:
-    """A missing, an empty, a truncated and a non-ONNX model file."""
-    paths = []
-    for name, data in {"missing.onnx": None, "empty.onnx": b"", "truncated.onnx": good[: len(good) // 2],
-                       "text.onnx": b"this is not an onnx model at all, just some text\n" * 4}.items():
-        p = folder / name
-        if data is not None:
-            p.write_bytes(data)
-        paths.append(p)
-    return paths
+def _sessions() -> list:
+    """StereoSession, and OpenVINOSession where OpenVINO is installed: both must refuse the same graphs alike."""
+    try:
+        import openvino  # noqa: F401
+    except ImportError:
+        return [StereoSession]
+    from rresm_infer.openvino_session import OpenVINOSession
+
+    return [StereoSession, OpenVINOSession]
 
 
+@pytest.mark.parametrize("session_class", _sessions())
 @pytest.mark.parametrize("kwargs, fragment", CONTRACT_CASES)
-def test_contract_violations(model_factory, kwargs, fragment):
+def test_contract_violations(model_factory, kwargs, fragment, session_class):
     path = model_factory(**kwargs)
     with pytest.raises(ModelError) as e:
-        StereoSession(path)
+        session_class(path)
     assert fragment in str(e.value)
     assert str(e.value).startswith(f"{path}: ") and "\n" not in str(e.value)
 
 
-def test_bad_files(tmp_path, model_factory):
-    for p in bad_model_files(tmp_path, model_factory(c=1.0).read_bytes()):
+@pytest.mark.parametrize("session_class", _sessions())
+def test_bad_files(tmp_path, model_factory, session_class):
+    good = model_factory(c=1.0).read_bytes()
+    for name, data in {"missing.onnx": None, "empty.onnx": b"", "truncated.onnx": good[: len(good) // 2],
+                       "text.onnx": b"this is not an onnx model at all, just some text\n" * 4}.items():
+        p = tmp_path / name
+        if data is not None:
+            p.write_bytes(data)
         with pytest.raises(ModelError) as e:
-            StereoSession(p)
-        assert str(e.value).startswith(f"{p}: ") and "\n" not in str(e.value), p.name
+            session_class(p)
+        assert str(e.value).startswith(f"{p}: ") and "\n" not in str(e.value), name
 
 
 def test_explicit_cuda_without_cuda_is_a_provider_error(model_factory):
