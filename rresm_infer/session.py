@@ -269,24 +269,20 @@ def open_session(
     path: str | Path,
     providers: str | Sequence[ProviderSpec] = "auto",
     intra_op_threads: int | None = None,
-    *,
-    trt_fp16_enable: bool = True,
-    trt_engine_cache_path: str | Path | None = None,
-    io_binding: bool | None = None,
+    **onnxruntime_options,
 ):
     """The session ``providers`` asks for: ``"openvino"`` / ``"openvino-bf16"`` an ``OpenVINOSession`` (OpenVINO's
-    CPU runtime in f32 / bf16, ``intra_op_threads`` its thread count), anything else a ``StereoSession``."""
+    CPU runtime in f32 / bf16, ``intra_op_threads`` its thread count), anything else a ``StereoSession``, which
+    takes ``onnxruntime_options`` (``trt_fp16_enable``, ``trt_engine_cache_path``, ``io_binding``)."""
     if isinstance(providers, str) and providers.lower() in OPENVINO_PROVIDERS:
         from .openvino_session import OpenVINOSession
 
-        misplaced = [name for name, given in (("trt_fp16_enable", not trt_fp16_enable),
-                                              ("trt_engine_cache_path", trt_engine_cache_path is not None),
-                                              ("io_binding", bool(io_binding))) if given]
+        unset = {"trt_fp16_enable": (True,), "trt_engine_cache_path": (None,), "io_binding": (None, False)}
+        misplaced = [k for k, v in onnxruntime_options.items() if v not in unset.get(k, ())]
         if misplaced:
-            raise ProviderError(f"{', '.join(misplaced)} apply to onnxruntime's GPU providers, not to {providers}")
+            raise ProviderError(f"{', '.join(misplaced)} apply to onnxruntime's providers, not to {providers}")
         return OpenVINOSession(path, OPENVINO_PROVIDERS[providers.lower()], threads=intra_op_threads)
-    return StereoSession(path, providers, intra_op_threads, trt_fp16_enable=trt_fp16_enable,
-                         trt_engine_cache_path=trt_engine_cache_path, io_binding=io_binding)
+    return StereoSession(path, providers, intra_op_threads, **onnxruntime_options)
 
 
 def check_pair(left: np.ndarray, right: np.ndarray, pad_multiple: int) -> None:

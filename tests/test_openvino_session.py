@@ -1,7 +1,6 @@
 """The OpenVINO path: same disparities in f32, bf16 within 0.1 px (the contract and bad-file cases run on both
 sessions in test_session.py)."""
 import sys
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +12,7 @@ from rresm_infer.session import open_session
 ov = pytest.importorskip("openvino", reason="OpenVINO is not installed (the dev extra installs it)")
 
 from rresm_infer.openvino_session import OpenVINOSession  # noqa: E402
+from test_session import check_concurrent_runs_match_serial  # noqa: E402
 
 SAMPLE = Path(__file__).resolve().parents[1] / "examples" / "sample"
 HAS_BF16 = "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
@@ -39,6 +39,7 @@ def test_open_session_dispatches_on_the_provider(model_factory):
     assert type(open_session(path, "cpu")).__name__ == "StereoSession"
     with pytest.raises(ProviderError, match="io_binding"):
         open_session(path, "openvino", io_binding=True)
+    assert isinstance(open_session(path, "openvino", io_binding=False, trt_fp16_enable=True), OpenVINOSession)
     with pytest.raises(ProviderError, match="trt_engine_cache_path"):
         open_session(path, "openvino", trt_engine_cache_path="/tmp/x")
     with pytest.raises(ProviderError, match="unknown OpenVINO precision"):
@@ -64,23 +65,9 @@ def test_shapes_and_types_are_refused_before_openvino(model_factory):
 
 def test_concurrent_runs_match_serial_and_reuse_requests(model_factory):
     s = OpenVINOSession(model_factory(a=2.0, b=1.0))
-    inputs = [(batch(2 * i), batch(2 * i + 1)) for i in range(8)]
-    serial = [s.run(l, r) for l, r in inputs]
-    got: list = [None] * len(inputs)
-
-    def work(i):
-        for _ in range(5):
-            got[i] = s.run(*inputs[i])
-
-    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(inputs))]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    for a, b in zip(serial, got):
-        np.testing.assert_array_equal(a, b)
+    check_concurrent_runs_match_serial(s)  # 16 threads released together
     ((compiled, requests),) = s._compiled.values()  # one shape, one compile
-    assert 1 <= requests.qsize() <= len(inputs)  # requests are pooled, at most one per concurrent caller
+    assert 1 <= requests.qsize() <= 16  # requests are pooled, at most one per concurrent caller
 
 
 def test_compiled_shapes_are_bounded_least_recently_used_first(model_factory, monkeypatch):

@@ -253,8 +253,9 @@ def test_io_binding_matches_plain_run(model_factory, monkeypatch):
         bound.run(batch(0, 15, 24), batch(1, 15, 24))
 
 
-def _check_concurrent_runs_match_serial(s: StereoSession) -> None:
-    """16 threads released together, one pair each: every result equals the serial one."""
+def check_concurrent_runs_match_serial(s) -> None:
+    """16 threads released together, one pair each: every result equals the serial one (either runtime's session;
+    test_openvino_session uses it too)."""
     inputs = [(batch(i), batch(100 + i)) for i in range(16)]
     serial = [s.run(l, r) for l, r in inputs]
     results = [None] * len(inputs)
@@ -274,11 +275,11 @@ def _check_concurrent_runs_match_serial(s: StereoSession) -> None:
 
 
 def test_io_binding_concurrent_runs_match_serial(model_factory):
-    _check_concurrent_runs_match_serial(StereoSession(model_factory(a=2.0, b=1.0), intra_op_threads=1, io_binding=True))
+    check_concurrent_runs_match_serial(StereoSession(model_factory(a=2.0, b=1.0), intra_op_threads=1, io_binding=True))
 
 
 def test_concurrent_runs_match_serial(model_factory):
-    _check_concurrent_runs_match_serial(StereoSession(model_factory(a=2.0, b=1.0), intra_op_threads=1))
+    check_concurrent_runs_match_serial(StereoSession(model_factory(a=2.0, b=1.0), intra_op_threads=1))
 
 
 def write_card(folder, onnx_path, sha=None, size=None):
