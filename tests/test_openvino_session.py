@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rresm_infer.errors import InferenceError, ProviderError
+from rresm_infer.errors import ProviderError
 from rresm_infer.session import open_session
 
 ov = pytest.importorskip("openvino", reason="OpenVINO is not installed (the dev extra installs it)")
@@ -51,16 +51,6 @@ def test_missing_openvino_is_one_line_with_the_fix(model_factory, monkeypatch):
     with pytest.raises(ProviderError) as e:
         open_session(model_factory(c=1.0), "openvino")
     assert "pip install 'rresm-infer[openvino]'" in str(e.value) and "\n" not in str(e.value)
-
-
-def test_shapes_and_types_are_refused_before_openvino(model_factory):
-    s = OpenVINOSession(model_factory(c=1.0))
-    with pytest.raises(InferenceError, match="multiples of 8"):
-        s.run(batch(0, 15, 24), batch(1, 15, 24))
-    with pytest.raises(InferenceError, match="float32"):
-        s.run(batch(0).astype(np.float64), batch(1))
-    with pytest.raises(InferenceError, match="differ"):
-        s.run(batch(0), batch(1, 24, 24))
 
 
 def test_concurrent_runs_match_serial_and_reuse_requests(model_factory):

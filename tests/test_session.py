@@ -34,12 +34,26 @@ def test_auto_logs_the_providers(model_factory, caplog):
     assert any("CPUExecutionProvider" in r.getMessage() for r in caplog.records)
 
 
-def test_unpadded_input_is_refused_before_onnxruntime(model_factory):
-    s = StereoSession(model_factory(c=1.0))
+def _sessions() -> list:
+    """StereoSession, and OpenVINOSession where OpenVINO is installed: both must refuse the same graphs alike."""
+    try:
+        import openvino  # noqa: F401
+    except ImportError:
+        return [StereoSession]
+    from rresm_infer.openvino_session import OpenVINOSession
+
+    return [StereoSession, OpenVINOSession]
+
+
+@pytest.mark.parametrize("session_class", _sessions())
+def test_bad_inputs_are_refused_before_the_runtime(model_factory, session_class):
+    s = session_class(model_factory(c=1.0))
     with pytest.raises(InferenceError, match="multiples of 8"):
         s.run(batch(0, 15, 24), batch(1, 15, 24))
     with pytest.raises(InferenceError, match="float32"):
         s.run(batch(0).astype(np.float64), batch(1))
+    with pytest.raises(InferenceError, match="differ"):
+        s.run(batch(0), batch(1, 24, 24))
 
 
 def test_warmup_runs(model_factory):
@@ -57,17 +71,6 @@ CONTRACT_CASES = [
     (dict(metadata={"pad_multiple": "0"}), "must be positive"),
     (dict(metadata={"input_color_order": "BGR"}), "input_color_order"),
 ]
-
-
-def _sessions() -> list:
-    """StereoSession, and OpenVINOSession where OpenVINO is installed: both must refuse the same graphs alike."""
-    try:
-        import openvino  # noqa: F401
-    except ImportError:
-        return [StereoSession]
-    from rresm_infer.openvino_session import OpenVINOSession
-
-    return [StereoSession, OpenVINOSession]
 
 
 @pytest.mark.parametrize("session_class", _sessions())
