@@ -9,7 +9,12 @@ on the start (forward-backward check), on a grey copy scaled to at most ``max_wi
 The verdict is the median of |dy| over the kept tracks, in input pixels: rows that disagree by more than
 ``threshold_px`` (2 px: a good SCARED calibration gives ~0.4 px, stereo matchers degrade visibly beyond ~1-2 px)
 mean the calibration does not fit. |dy| rather than dy, because a rotation error tilts the rows, which leaves the
-signed median near zero. Fewer than ``min_matches`` tracks (flat, dark or blurred frames) give no verdict.
+signed median near zero. Fewer than ``min_matches`` tracks (flat, dark or blurred frames) give no verdict, and
+say so: a result whose alignment could not be checked must not read like one that passed.
+
+The same tracks give the horizontal disparity dx = x_left - x_right, positive for a left and right in order. Mostly
+negative dx means the views are swapped (the network then still returns a smooth map, ~40 % too near on SCARED);
+|dx| and |dy| both ~0 on nearly every track means the two views are the same picture.
 """
 from __future__ import annotations
 
@@ -27,6 +32,14 @@ _BORDER_PX = 7  # keep corners this far from the invalid (black) border, whose e
 _LK_WINDOW = (15, 15)
 _LK_LEVELS = 3  # 15 px window over 3 pyramid levels follows disparities up to ~100 scaled px
 _LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
+# Swapped: over this share of the tracks move the wrong way by more than the tracking noise. A real pair has a few
+# wrong-way tracks at most (repeated texture, specular highlights); a swapped one has nearly all of them.
+SWAPPED_FRACTION = 0.6
+_SWAP_NOISE_PX = 0.5  # input pixels; |dx| below this is "no motion", neither sign
+# Identical: this share of the tracks moved less than _SAME_PX in both axes. A stereo pair has disparity everywhere
+# except at infinity; the same frame twice (or a right view that is a copy of the left) has none.
+SAME_FRACTION = 0.9
+_SAME_PX = 0.25
 
 
 @dataclass(frozen=True)
@@ -38,6 +51,9 @@ class AlignmentCheck:
     matches: int
     threshold_px: float = DEFAULT_THRESHOLD_PX
     min_matches: int = DEFAULT_MIN_MATCHES
+    median_dx_px: float | None = None  # dx = x_left - x_right: the tracks' disparity, positive for an ordered pair
+    negative_dx_fraction: float | None = None  # share of tracks with dx < -0.5 px (moving the wrong way)
+    static_fraction: float | None = None  # share of tracks with |dx| and |dy| under 0.25 px (no disparity at all)
 
     @property
     def misaligned(self) -> bool | None:
@@ -46,7 +62,42 @@ class AlignmentCheck:
             return None
         return self.median_abs_dy_px > self.threshold_px
 
+    @property
+    def swapped(self) -> bool | None:
+        """True: most tracks move the wrong way, the left and right views look swapped; None: too few tracks."""
+        if self.negative_dx_fraction is None:
+            return None
+        return self.negative_dx_fraction > SWAPPED_FRACTION
+
+    @property
+    def identical(self) -> bool | None:
+        """True: nearly no track moved at all, the two views look like the same picture; None: too few tracks."""
+        if self.static_fraction is None:
+            return None
+        return self.static_fraction > SAME_FRACTION
+
+    def warnings(self) -> tuple[str, ...]:
+        """Every warning this check gives: misaligned rows, swapped views, identical views, or no verdict."""
+        if self.median_abs_dy_px is None:
+            return (
+                f"alignment not verifiable: only {self.matches} features could be tracked between the views "
+                f"(need {self.min_matches}); the calibration and the left/right order are unchecked",
+            )
+        found = [self.warning()]
+        if self.swapped:
+            found.append(
+                f"left and right look swapped: {self.negative_dx_fraction:.0%} of {self.matches} matched features "
+                f"lie further right in the left view (median disparity {self.median_dx_px:+.1f} px); depth is wrong"
+            )
+        if self.identical:
+            found.append(
+                f"the two views look identical: {self.static_fraction:.0%} of {self.matches} matched features have "
+                "no disparity; depth is meaningless (the same image passed twice?)"
+            )
+        return tuple(w for w in found if w is not None)
+
     def warning(self) -> str | None:
+        """The misalignment warning alone (rows that disagree), or None."""
         if not self.misaligned:
             return None
         return (
@@ -62,7 +113,39 @@ class AlignmentCheck:
             "matches": self.matches,
             "threshold_px": self.threshold_px,
             "misaligned": self.misaligned,
+            "median_dx_px": _rounded(self.median_dx_px),
+            "swapped": self.swapped,
+            "identical": self.identical,
         }
+
+
+# Two input views whose grey copies (at most DEFAULT_MAX_WIDTH wide) differ by less than this mean absolute level are
+# the same picture: real pairs differ by 15-47 levels (SCARED d1k1 raw 14.9, its rectified pair 26.9, the sample 47.4),
+# a JPEG re-encoding of one view by 0.4-1.3, and even a 1-pixel shift by 2.4-5.4.
+SAME_VIEWS_LEVELS = 2.0
+
+
+def views_difference(left: np.ndarray, right: np.ndarray, max_width: int = DEFAULT_MAX_WIDTH) -> float:
+    """Mean absolute grey-level difference of the two views, on copies at most ``max_width`` wide (cheap)."""
+    h, w = left.shape[:2]
+    scale = min(1.0, max_width / w)
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    return float(cv2.absdiff(_grey(left, size), _grey(right, size)).mean())
+
+
+def identical_views_warning(left: np.ndarray, right: np.ndarray) -> str | None:
+    """A warning when the two input views are (nearly) the same picture: no stereo, so no depth to measure.
+
+    Checked on the inputs rather than the rectified views, because rectifying one image with both cameras' maps
+    (the same raw frame passed twice) shifts it by the principal points' difference and hides the copy.
+    """
+    diff = views_difference(left, right)
+    if diff >= SAME_VIEWS_LEVELS:
+        return None
+    return (
+        f"the two views are nearly identical (mean difference {diff:.2f} grey levels, real pairs differ by 15 or "
+        "more): the same image passed twice? depth is meaningless"
+    )
 
 
 def _rounded(v: float | None) -> float | None:
@@ -113,7 +196,11 @@ def check_alignment(
     matches = int(kept.sum())
     if matches < min_matches:
         return AlignmentCheck(None, None, matches, threshold_px, min_matches)
+    dx = (start[kept, 0] - ahead[kept, 0]) / scale
     dy = (start[kept, 1] - ahead[kept, 1]) / scale
     return AlignmentCheck(
-        float(np.median(np.abs(dy))), float(np.median(dy)), matches, threshold_px, min_matches
+        float(np.median(np.abs(dy))), float(np.median(dy)), matches, threshold_px, min_matches,
+        median_dx_px=float(np.median(dx)),
+        negative_dx_fraction=float(np.mean(dx < -_SWAP_NOISE_PX)),
+        static_fraction=float(np.mean((np.abs(dx) < _SAME_PX) & (np.abs(dy) < _SAME_PX))),
     )

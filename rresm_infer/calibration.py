@@ -9,6 +9,7 @@ import dataclasses
 import json
 import math
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
 
 import cv2
@@ -27,8 +28,24 @@ _KEY_SPELLINGS: dict[str, tuple[str, ...]] = {
 }
 _SIZE_KEYS = ("image_width", "image_height", "width", "height", "image_size", "imageSize")
 _WANTED_KEYS = tuple(k for spellings in _KEY_SPELLINGS.values() for k in spellings) + _SIZE_KEYS
-# A baseline this short is not an endoscope in millimetres; it is almost always a calibration saved in metres.
-_MIN_BASELINE_MM = 0.5
+# Plausible baseline |T| in mm. Below 0.5 mm no stereo endoscope exists (the narrowest, e.g. 3D neuro-endoscopes,
+# have ~1-2 mm; SCARED's da Vinci scope 4.1-4.4 mm): a value that short is almost always a calibration saved in
+# metres. Above 1000 mm is wider than any stereo camera a depth map in mm is made for (car rigs such as KITTI's are
+# 0.54 m): a translation that long is a calibration in another unit (um) or a corrupt file.
+BASELINE_RANGE_MM = (0.5, 1000.0)
+# Plausible focal length in pixels. A lens images its field onto the sensor with f = (width / 2) / tan(fov / 2): a
+# 64-pixel image with a 175-degree fisheye still has f > 1 px, and a 100-megapixel telephoto stays under 1e6 px.
+# Outside, f * B / d is not a depth (1e-300 gives 0 mm, 1e300 gives inf).
+FOCAL_RANGE_PX = (1.0, 1e6)
+# The right camera may look in a direction at most this far from the left one's. Stereo rigs for dense matching
+# converge by a few degrees (endoscopes < 1 degree); past 45 the rectified views hardly overlap, and an R of 90 or 180
+# degrees is a transposed, inverted or mislabelled matrix, which would otherwise rectify into plausible-looking noise.
+MAX_ROTATION_DEG = 45.0
+# Sides of an image size: OpenCV takes sizes as 32-bit ints, and no camera has a side over 100 000 px.
+_MAX_IMAGE_SIDE = 100_000
+# An integer beyond 2**53 cannot be a calibration value written as an integer: float64 cannot even hold it exactly,
+# and OpenCV's parser clamps anything beyond int64 to +-2**63 without a word.
+_MAX_EXACT_INT = 2**53
 _ROTATION_TOL = 1e-3
 _MAX_MATRIX_ELEMENTS = 16  # Q, the largest matrix a calibration file holds, is 4 x 4
 
@@ -81,16 +98,83 @@ class StereoCalibration:
         return _from_values(values, path)
 
 
+def geometry_problem(focal_px: float, baseline_mm: float) -> str | None:
+    """Why (focal, baseline) cannot turn disparity into depth in mm, or None when both are plausible.
+
+    Shared by calibration files and by the focal_px/baseline_mm given for rectified inputs, so both refuse alike.
+    """
+    return range_problem("focal length", focal_px, FOCAL_RANGE_PX, "px") or range_problem(
+        "baseline", baseline_mm, BASELINE_RANGE_MM, "mm"
+    )
+
+
+def range_problem(name: str, value: Any, bounds: tuple[float, float], unit: str) -> str | None:
+    """Why ``value`` is not a finite number within ``bounds``, or None. NaN, inf, 0 and negatives all fail."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError, OverflowError):
+        return f"{name} must be a number, got {value!r}"
+    if not math.isfinite(v) or v <= 0:
+        return f"{name} must be a positive finite number, got {v:g} {unit}"
+    lo, hi = bounds
+    if not lo <= v <= hi:
+        return f"{name} {v:.4g} {unit} is outside the plausible range {lo:g}..{hi:g} {unit}"
+    return None
+
+
+class _DuplicateKey(Exception):
+    """Raised inside json.loads: the key that appears twice in one object."""
+
+
+class _HugeInteger(Exception):
+    """Raised inside json.loads: an integer literal of more digits than any float64 holds exactly."""
+
+
+def _unique_object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
+
+
+def _json_int(text: str) -> int:
+    # Called with the literal's text, before int() runs: a 5000-digit literal never reaches Python's digit limit.
+    value = int(text) if len(text) <= 20 else None
+    if value is None or abs(value) > _MAX_EXACT_INT:
+        raise _HugeInteger(f"{text[:12]}... ({len(text.lstrip('-'))} digits)" if len(text) > 20 else text)
+    return value
+
+
 def _read_json(path: Path) -> dict[str, Any]:
     # Parsed directly rather than via FileStorage: the same code then reads OpenCV's {"type_id": "opencv-matrix"}
     # objects and hand-written nested lists, and errors carry json's line/column.
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:  # deep nesting: recursion
+        doc = json.loads(path.read_text(encoding="utf-8"), object_pairs_hook=_unique_object, parse_int=_json_int)
+    except _DuplicateKey as e:
+        raise CalibrationError(f"key {e.args[0]!r} appears twice; which one is meant is ambiguous", path) from None
+    except _HugeInteger as e:
+        raise CalibrationError(f"integer {e.args[0]} is too large for a calibration value", path) from None
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:  # deep nesting: recursion
         raise CalibrationError(f"not a readable JSON calibration ({type(e).__name__}: {e})", path) from None
     if not isinstance(doc, dict):
         raise CalibrationError("JSON calibration must be an object with keys K1 D1 K2 D2 R T", path)
+    for key in _WANTED_KEYS:
+        if key in doc and _holds_boolean(doc[key]):
+            raise CalibrationError(f"{key!r} holds true/false where a number belongs", path)
     return {k: _json_value(v, k, path) for k, v in doc.items()}
+
+
+def _holds_boolean(value: Any) -> bool:
+    """JSON true/false anywhere in a value: Python reads them as 1 and 0, which a calibration never means."""
+    if isinstance(value, bool):
+        return True
+    if isinstance(value, list):
+        return any(_holds_boolean(v) for v in value)
+    if isinstance(value, dict):
+        return any(_holds_boolean(v) for v in value.values())
+    return False
 
 
 def _json_value(value: Any, key: str, path: Path) -> Any:
@@ -98,12 +182,12 @@ def _json_value(value: Any, key: str, path: Path) -> Any:
         try:
             shape = (int(value["rows"]), int(value["cols"])) if "rows" in value else tuple(map(int, value["sizes"]))
             return np.asarray(value["data"], dtype=np.float64).reshape(shape)
-        except (KeyError, ValueError, TypeError) as e:
+        except (KeyError, ValueError, TypeError, OverflowError) as e:
             raise CalibrationError(f"malformed opencv-matrix {key!r} ({e})", path) from None
     if isinstance(value, list):
         try:
             return np.asarray(value, dtype=np.float64)
-        except (ValueError, TypeError):
+        except (ValueError, TypeError, OverflowError):
             raise CalibrationError(f"{key!r} is not a numeric matrix", path) from None
     return value
 
@@ -119,6 +203,7 @@ def _read_filestorage(path: Path) -> dict[str, Any]:
         root = fs.root()
         if not root.isMap():
             raise CalibrationError("not an OpenCV calibration file (no top-level map of keys)", path)
+        _refuse_duplicates(root.keys(), path)
         out: dict[str, Any] = {}
         # Only the entries we use are read: a tool's extra entries (per-view poses, P1/P2...) can neither break nor
         # slow down loading.
@@ -136,13 +221,22 @@ def _read_filestorage(path: Path) -> dict[str, Any]:
         fs.release()
 
 
+def _refuse_duplicates(keys: Sequence[str], path: Path) -> None:
+    """FileStorage keeps every copy of a repeated key and getNode returns the first: refuse rather than guess."""
+    seen: set[str] = set()
+    for key in keys:
+        if key in seen and key in _WANTED_KEYS:
+            raise CalibrationError(f"key {key!r} appears twice; which one is meant is ambiguous", path)
+        seen.add(key)
+
+
 def _filestorage_value(node: cv2.FileNode) -> Any:
     if node.isMap():
         return _filestorage_matrix(node)
     if node.isSeq():
         return _filestorage_numbers(node, "sequence")
     if node.isReal() or node.isInt():
-        return node.real()
+        return _filestorage_real(node)
     if node.isString():
         return node.string()
     return None
@@ -181,7 +275,14 @@ def _filestorage_numbers(node: cv2.FileNode, what: str) -> np.ndarray:
     items = [node.at(i) for i in range(n)]
     if not all(item.isReal() or item.isInt() for item in items):
         raise ValueError(f"{what} holds something other than numbers")
-    return np.array([item.real() for item in items], dtype=np.float64)
+    return np.array([_filestorage_real(item) for item in items], dtype=np.float64)
+
+
+def _filestorage_real(node: cv2.FileNode) -> float:
+    value = node.real()
+    if node.isInt() and abs(value) >= _MAX_EXACT_INT:  # beyond int64 the parser has clamped it to +-2**63
+        raise ValueError(f"integer {value:.4g} is too large for a calibration value")
+    return value
 
 
 def _cv_reason(e: BaseException) -> str:
@@ -192,15 +293,26 @@ def _cv_reason(e: BaseException) -> str:
 def _from_values(values: dict[str, Any], path: Path) -> StereoCalibration:
     arrays: dict[str, np.ndarray] = {}
     for name, spellings in _KEY_SPELLINGS.items():
-        found = next((values[k] for k in spellings if values.get(k) is not None), None)
-        if found is None:
+        present = [k for k in spellings if values.get(k) is not None]
+        if not present:
             raise CalibrationError(f"missing key {' or '.join(spellings)}", path)
-        if not isinstance(found, np.ndarray):
-            raise CalibrationError(f"{name} is not a matrix", path)
-        arrays[name] = found
+        for key in present:
+            if not isinstance(values[key], np.ndarray):
+                raise CalibrationError(f"{key} is not a matrix", path)
+        _refuse_disagreeing_spellings(values, present, path)
+        arrays[name] = values[present[0]]
     calibration = StereoCalibration(**arrays, source=str(path))
     size = _image_size(values, calibration.K1, path)
     return calibration if size is None else dataclasses.replace(calibration, image_size=size)
+
+
+def _refuse_disagreeing_spellings(values: dict[str, Any], keys: list[str], path: Path) -> None:
+    """K1 and M1 (or K2 and M2) both given must be the same matrix; otherwise which camera is meant is a guess."""
+    first = values[keys[0]]
+    for key in keys[1:]:
+        other = values[key]
+        if other.shape != first.shape or not np.array_equal(other, first, equal_nan=True):
+            raise CalibrationError(f"{keys[0]} and {key} both given and they differ; keep one of them", path)
 
 
 def _image_size(values: dict[str, Any], K1: np.ndarray, path: Path) -> tuple[int, int] | None:
@@ -211,11 +323,11 @@ def _image_size(values: dict[str, Any], K1: np.ndarray, path: Path) -> tuple[int
     """
     for wk, hk in (_SIZE_KEYS[0:2], _SIZE_KEYS[2:4]):
         if values.get(wk) is not None and values.get(hk) is not None:
-            try:
-                w, h = float(values[wk]), float(values[hk])
-            except (TypeError, ValueError):
-                raise CalibrationError(f"{wk}/{hk} must be numbers", path) from None
-            return _positive_size(w, h, path)
+            w, h = values[wk], values[hk]
+            # bool is an int in Python; a string would be read by float() too: neither is a size.
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (w, h)):
+                raise CalibrationError(f"{wk}/{hk} must be numbers, got {w!r} and {h!r}", path)
+            return _positive_size(float(w), float(h), path)
     raw = values.get("image_size", values.get("imageSize"))
     if raw is None:
         return None
@@ -235,6 +347,8 @@ def _image_size(values: dict[str, Any], K1: np.ndarray, path: Path) -> tuple[int
 def _positive_size(w: float, h: float, path: Path) -> tuple[int, int]:
     if not (math.isfinite(w) and math.isfinite(h)) or w < 1 or h < 1 or w != int(w) or h != int(h):
         raise CalibrationError(f"image size must be two positive integers, got {w} x {h}", path)
+    if max(w, h) > _MAX_IMAGE_SIDE:
+        raise CalibrationError(f"image size {w:.0f} x {h:.0f} has a side over {_MAX_IMAGE_SIDE} px", path)
     return int(w), int(h)
 
 
@@ -253,6 +367,10 @@ def _validate(c: StereoCalibration) -> None:
             raise CalibrationError(f"{name} must be 3x3, got shape {K.shape}", where)
         if K[0, 0] <= 0 or K[1, 1] <= 0:
             raise CalibrationError(f"{name} focal lengths must be positive, got fx={K[0, 0]:g} fy={K[1, 1]:g}", where)
+        for axis, f in (("fx", K[0, 0]), ("fy", K[1, 1])):
+            problem = range_problem("focal length", f, FOCAL_RANGE_PX, "px")
+            if problem is not None:
+                raise CalibrationError(f"{name} {axis}: {problem}", where)
         if not np.allclose(K[2], (0.0, 0.0, 1.0)):
             raise CalibrationError(f"{name} last row must be 0 0 1", where)
     R = c.R
@@ -260,14 +378,28 @@ def _validate(c: StereoCalibration) -> None:
         raise CalibrationError(f"R must be 3x3, got shape {R.shape}", where)
     if np.abs(R @ R.T - np.eye(3)).max() > _ROTATION_TOL or abs(np.linalg.det(R) - 1.0) > _ROTATION_TOL:
         raise CalibrationError("R is not a rotation matrix (must be orthonormal with determinant +1)", where)
+    angle = math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0))))
+    if angle > MAX_ROTATION_DEG:
+        raise CalibrationError(
+            f"R turns the right camera {angle:.0f} degrees from the left one (at most {MAX_ROTATION_DEG:g} for a "
+            "stereo pair): R is transposed, inverted or not this rig's",
+            where,
+        )
     if c.T.size != 3:
         raise CalibrationError(f"T must hold 3 values, got shape {c.T.shape}", where)
-    baseline = float(np.linalg.norm(c.T))
+    baseline = math.hypot(*(float(v) for v in c.T.ravel()))  # hypot: no overflow for T = [-1e300, 0, 0]
     if baseline == 0.0:
         raise CalibrationError("baseline |T| is zero", where)
-    if baseline < _MIN_BASELINE_MM:
+    lo, hi = BASELINE_RANGE_MM
+    if baseline < lo:
         raise CalibrationError(
-            f"baseline |T| = {baseline:.4g} is implausibly short for millimetres; "
+            f"baseline |T| = {baseline:.4g} is implausibly short for millimetres (at least {lo:g} mm); "
             "T looks like metres (multiply by 1000)",
+            where,
+        )
+    if baseline > hi:
+        raise CalibrationError(
+            f"baseline |T| = {baseline:.4g} mm is longer than any stereo camera's (at most {hi:g} mm); "
+            "T is in another unit or corrupt",
             where,
         )

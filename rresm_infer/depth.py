@@ -7,6 +7,24 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .calibration import geometry_problem
+
+# Image evidence: a pixel of the rectified left view whose every channel is at least SATURATED_LEVEL is a specular
+# highlight or blown-out tissue, and one whose brightest channel is at most DARK_LEVEL is the black vignette around a
+# laparoscope's circular image (or an unlit cavity). Neither has texture to match, so whatever disparity the network
+# draws there is interpolated from the neighbours, not measured; on a vignetted frame it reported near depth in the
+# black border. 250 and 8 leave the sensor's noise floor and its last few levels of headroom to real content.
+SATURATED_LEVEL = 250
+DARK_LEVEL = 8
+
+
+def image_evidence(image: np.ndarray) -> np.ndarray:
+    """Pixels of a uint8 image (H x W or H x W x C) that are neither saturated nor near-black (bool H x W)."""
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = img[..., None]
+    return (img.min(axis=2) < SATURATED_LEVEL) & (img.max(axis=2) > DARK_LEVEL)
+
 
 def valid_disparity(
     disparity: np.ndarray,
@@ -35,10 +53,26 @@ def valid_disparity(
 
 def depth_from_disparity(disparity: np.ndarray, focal_px: float, baseline_mm: float, valid: np.ndarray) -> np.ndarray:
     """float32 depth in mm, NaN where ``valid`` is False. Computed in float64 so f*B/d loses nothing to rounding."""
+    return depth_and_valid(disparity, focal_px, baseline_mm, valid)[0]
+
+
+def depth_and_valid(
+    disparity: np.ndarray, focal_px: float, baseline_mm: float, valid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(float32 depth in mm, NaN where invalid; ``valid`` narrowed to the pixels whose depth is finite and > 0).
+
+    A focal length or baseline that is not plausible geometry (NaN, inf, <= 0, 1e-300) is a ValueError: it would
+    give NaN, inf or 0 mm on every pixel that ``valid`` still vouches for. The narrowing catches what is left, a
+    float32 overflow of f*B/d, so ``valid`` never holds a depth that is not a number of millimetres.
+    """
+    problem = geometry_problem(focal_px, baseline_mm)
+    if problem is not None:
+        raise ValueError(problem)
     d = np.asarray(disparity, dtype=np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        z = (float(focal_px) * float(baseline_mm)) / d
-    return np.where(valid, z, np.nan).astype(np.float32)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        z = ((float(focal_px) * float(baseline_mm)) / d).astype(np.float32)
+        ok = np.asarray(valid, dtype=bool) & np.isfinite(z) & (z > 0)
+    return np.where(ok, z, np.float32(np.nan)), ok
 
 
 def q_matrix(focal_px: float, baseline_mm: float, cx: float, cy: float) -> np.ndarray:

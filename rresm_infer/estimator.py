@@ -17,10 +17,11 @@ from typing import Mapping
 
 import numpy as np
 
-from .alignment import AlignmentCheck, check_alignment
-from .calibration import StereoCalibration
-from .depth import depth_from_disparity, points_from_disparity, q_matrix, valid_disparity
+from .alignment import AlignmentCheck, check_alignment, identical_views_warning
+from .calibration import StereoCalibration, geometry_problem
+from .depth import depth_and_valid, image_evidence, points_from_disparity, q_matrix, valid_disparity
 from .errors import CalibrationError, ImageError, InferenceError
+from .formats import PNG_SCALE
 from .images import check_color_order, convert_color_order, load_pair
 from .padding import pad_to_multiple, padding_for, resize_disparity, resize_image, scaled_size, unpad
 from .rectification import StereoRectifier
@@ -29,9 +30,22 @@ from .session import default_model_path, open_session
 log = logging.getLogger(__name__)
 
 ImageSource = str | Path | np.ndarray
-# Below this share of pixels with a depth the result is more likely a failure (wrong calibration, swapped
-# cameras, lens covered) than a scene.
-_LOW_VALID_FRACTION = 0.2
+# Below this share of the pixels with image content (inside the rectified window, neither saturated nor black)
+# having a valid disparity, the result is more likely a failure (wrong calibration, swapped cameras, lens covered)
+# than a scene. The model gives 0.96-0.97 on real pairs (SCARED d1k1 0.97, the sample 0.96); what a real scene may
+# lose is the strip x < d at the left edge, up to max_disparity / width (30 % at 640 px), so below 0.6 more than that
+# strip is missing.
+LOW_VALID_FRACTION = 0.6
+# The network is known to handle inputs whose shorter side is at least this many pixels (it was trained on 224 x 448
+# crops of 512-row frames). Smaller, the scene's disparities shrink with it and fine structure falls under the
+# quarter-resolution cost volume: the sample run at scale 0.25 (160 x 128) gives a median of 44.7 mm where the truth
+# is ~82 mm, with no other symptom.
+MIN_NETWORK_SIDE_PX = 256
+# The smallest disparity (input pixels) at which a median depth is still a measurement: at 2 px a 0.25 px error is a
+# 12 % depth error. With max_disparity this bounds the plausible median depth: f*B/max_disparity .. f*B/2.
+MIN_DISPARITY_PX = 2.0
+# Depth PNGs store round(mm * 256) in uint16: anything above this is written as 0 (unknown).
+PNG_MAX_DEPTH_MM = 65535 / PNG_SCALE
 
 
 def _frozen(a: np.ndarray | None) -> np.ndarray | None:
@@ -134,8 +148,9 @@ class DepthEstimator:
             raise ValueError("give both focal_px and baseline_mm, or neither")
         if calibration is not None and focal_px is not None:
             raise ValueError("focal_px/baseline_mm are for rectified inputs; with a calibration they come from it")
-        if focal_px is not None and (focal_px <= 0 or baseline_mm <= 0):  # type: ignore[operator]
-            raise ValueError("focal_px and baseline_mm must be positive")
+        problem = None if focal_px is None else geometry_problem(focal_px, baseline_mm)  # type: ignore[arg-type]
+        if problem is not None:
+            raise ValueError(f"focal_px/baseline_mm: {problem}")
         self.focal_px, self.baseline_mm = focal_px, baseline_mm
         self.model_path = Path(model) if model is not None else default_model_path(providers)
         self.session = open_session(
@@ -190,7 +205,6 @@ class DepthEstimator:
 
     def predict(self, left: ImageSource, right: ImageSource) -> StereoResult:
         timings: dict[str, float] = {}
-        warnings: list[str] = []
         left_img, right_img = load_pair(left, right, self.color_order)
         h, w = left_img.shape[:2]
         if self.calibration is not None and self.calibration.image_size not in (None, (w, h)):
@@ -199,6 +213,7 @@ class DepthEstimator:
                 f"images are {w}x{h} but the calibration {self.calibration.source} is for {cw}x{ch}",
                 left if not isinstance(left, np.ndarray) else None,
             )
+        warnings = _input_warnings(left_img, right_img, scaled_size(w, h, self.scale), self.scale)
 
         t0 = time.perf_counter()
         rect: StereoRectifier | None = None
@@ -211,13 +226,11 @@ class DepthEstimator:
         t1 = time.perf_counter()
         timings["rectify"] = (t1 - t0) * 1e3
         window = rect.valid_left() if rect is not None else None
+        content = image_evidence(left_r) if window is None else window & image_evidence(left_r)
         alignment: AlignmentCheck | None = None
         if self.alignment_check:
-            alignment = check_alignment(left_r, right_r, window)
-            message = alignment.warning()
-            if message is not None:
-                warnings.append(message)
-                log.warning("%s: %s", left if not isinstance(left, np.ndarray) else "pair", message)
+            alignment = check_alignment(left_r, right_r, content)
+            warnings += alignment.warnings()
             t1b = time.perf_counter()
             timings["alignment"] = (t1b - t1) * 1e3
             t1 = t1b
@@ -241,27 +254,15 @@ class DepthEstimator:
         disparity = resize_disparity(net_disparity, (w, h))
         # max_disparity is in network pixels; at input resolution it grows with the same width ratio.
         max_disp = self.session.max_disparity * (w / net_size[0])
-        valid = valid_disparity(disparity, max_disp, window)
-        depth, Q, focal, baseline = None, None, None, None
-        if rect is not None:
-            focal, baseline, Q = rect.focal_px, rect.baseline_mm, rect.Q
-        elif self.focal_px is not None:
-            focal, baseline = self.focal_px, self.baseline_mm
-            Q = q_matrix(focal, baseline, (w - 1) / 2.0, (h - 1) / 2.0)
+        valid = valid_disparity(disparity, max_disp, content)
+        focal, baseline, Q = self._geometry(rect, w, h)
+        depth = None
         if focal is not None:
-            depth = depth_from_disparity(disparity, focal, baseline, valid)
-        else:
-            warnings.append("no calibration and no focal_px/baseline_mm: depth not computed, disparity only")
+            depth, valid = depth_and_valid(disparity, focal, baseline, valid)
+        warnings += _output_warnings(disparity, depth, valid, content, max_disp, focal, baseline)
         timings["depth"] = (time.perf_counter() - t3) * 1e3
-
-        fraction = float(valid.mean())
-        if fraction < _LOW_VALID_FRACTION:
-            warnings.append(
-                f"only {fraction:.0%} of pixels have a valid disparity; check the calibration and the left/right order"
-            )
-        saturated = float(np.mean(disparity >= max_disp))
-        if saturated > 0.01:
-            warnings.append(f"{saturated:.1%} of disparities reach max_disparity {max_disp:g} px: scene too close")
+        for message in warnings:
+            log.warning("%s: %s", left if not isinstance(left, np.ndarray) else "pair", message)
 
         return StereoResult(
             disparity=_frozen(disparity.astype(np.float32, copy=False)),
@@ -280,7 +281,97 @@ class DepthEstimator:
             _rectifier=rect,
         )
 
+    def _geometry(
+        self, rect: StereoRectifier | None, w: int, h: int
+    ) -> tuple[float | None, float | None, np.ndarray | None]:
+        """(focal px, baseline mm, Q) of the rectified frame: the rectifier's, the given ones, or None for none."""
+        if rect is not None:
+            return rect.focal_px, rect.baseline_mm, rect.Q
+        if self.focal_px is not None:
+            q = q_matrix(self.focal_px, self.baseline_mm, (w - 1) / 2.0, (h - 1) / 2.0)  # type: ignore[arg-type]
+            return self.focal_px, self.baseline_mm, q
+        return None, None, None
+
     def _to_network(self, image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         """uint8 H x W x 3 (estimator order) -> float32 1 x 3 x h x w RGB in [0, 1]."""
         rgb = convert_color_order(resize_image(image, size), self.color_order, "RGB")
         return (np.transpose(rgb, (2, 0, 1))[None].astype(np.float32)) / np.float32(255.0)
+
+
+def _input_warnings(
+    left: np.ndarray, right: np.ndarray, net_size: tuple[int, int], scale: float
+) -> list[str]:
+    """Warnings about the pair itself, before the network runs: the same picture twice, an input too small."""
+    found = [identical_views_warning(left, right), _small_input_warning(left.shape[1], left.shape[0], net_size, scale)]
+    return [w for w in found if w is not None]
+
+
+def _small_input_warning(w: int, h: int, net_size: tuple[int, int], scale: float) -> str | None:
+    nw, nh = net_size
+    if min(nw, nh) >= MIN_NETWORK_SIDE_PX:
+        return None
+    how = f" (scale {scale:g} of {w}x{h})" if scale < 1 else ""
+    advice = "; use a larger scale" if min(w, h) >= MIN_NETWORK_SIDE_PX else ""
+    return (
+        f"the network runs at {nw}x{nh} px{how}, under the {MIN_NETWORK_SIDE_PX} px shorter side it is known to "
+        f"handle: depth is unreliable{advice}"
+    )
+
+
+def _output_warnings(
+    disparity: np.ndarray, depth: np.ndarray | None, valid: np.ndarray, content: np.ndarray,
+    max_disp: float, focal: float | None, baseline: float | None,
+) -> list[str]:
+    """Warnings about what came out: too little valid, a median depth the rig cannot measure, saturation, clipping."""
+    found = [_low_valid_warning(valid, content)]
+    if focal is None:
+        found.append("no calibration and no focal_px/baseline_mm: depth not computed, disparity only")
+    else:
+        found.append(_median_depth_warning(disparity, content, max_disp, focal * baseline))  # type: ignore[operator]
+        found.append(_png_clipping_warning(depth))
+    saturated = float(np.mean(disparity >= max_disp))
+    if saturated > 0.01:
+        found.append(f"{saturated:.1%} of disparities reach max_disparity {max_disp:g} px: scene too close")
+    return [w for w in found if w is not None]
+
+
+def _low_valid_warning(valid: np.ndarray, content: np.ndarray) -> str | None:
+    if not content.any():
+        return "no pixel of the left view has image content (all black, saturated or outside the rectified image)"
+    fraction = float(valid.sum() / content.sum())
+    if fraction >= LOW_VALID_FRACTION:
+        return None
+    return (
+        f"only {fraction:.0%} of the pixels with image content have a valid disparity (real pairs: over 90 %); "
+        "check the calibration and the left/right order"
+    )
+
+
+def _median_depth_warning(
+    disparity: np.ndarray, content: np.ndarray, max_disp: float, fb: float
+) -> str | None:
+    """The median over every content pixel, valid or not, so a scene mostly beyond max_disparity shows too."""
+    if not content.any():
+        return None
+    median = float(np.median(disparity[content]))
+    if MIN_DISPARITY_PX <= median < max_disp:
+        return None
+    depth = f"{fb / median:.1f} mm" if median > 0 else "beyond infinity"
+    return (
+        f"median depth {depth} (disparity {median:.2f} px) is outside what this calibration measures, "
+        f"{fb / max_disp:.1f}..{fb / MIN_DISPARITY_PX:.0f} mm (disparities {MIN_DISPARITY_PX:g}..{max_disp:g} px): "
+        "check the focal length, baseline and left/right order"
+    )
+
+
+def _png_clipping_warning(depth: np.ndarray | None) -> str | None:
+    if depth is None:
+        return None
+    with np.errstate(invalid="ignore"):
+        clipped = int(np.count_nonzero(depth > PNG_MAX_DEPTH_MM))
+    if clipped == 0:
+        return None
+    return (
+        f"{clipped} pixels ({clipped / depth.size:.1%}) lie beyond {PNG_MAX_DEPTH_MM:.2f} mm, which the uint16 "
+        "depth PNG (mm x 256) stores as 0 (unknown); the float TIFF holds them"
+    )

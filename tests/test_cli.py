@@ -59,7 +59,10 @@ def test_single_pair_json(tmp_path, constant_model, calib_file):
     assert stats["min"] == pytest.approx(float(finite.min())) and stats["max"] == pytest.approx(float(finite.max()))
     assert stats["valid_fraction"] == pytest.approx(finite.size / depth.size)
     assert set(pair["timings_ms"]) == {"rectify", "alignment", "preprocess", "inference", "depth"}
-    assert doc["providers"] == ["CPUExecutionProvider"] and pair["warnings"] == []
+    assert doc["providers"] == ["CPUExecutionProvider"]
+    # A 64x48 noise pair: too small for the network and nothing to track (each case: tests/test_trust.py).
+    small, unverified = pair["warnings"]
+    assert small.startswith("the network runs at 64x48 px") and unverified.startswith("alignment not verifiable")
     assert res.stderr == ""  # no progress bar with --json
 
 
