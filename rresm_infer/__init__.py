@@ -22,6 +22,7 @@ _LAZY = {
     "StereoCalibration": "calibration",
     "StereoRectifier": "rectification",
     "StereoSession": "session",
+    "OutputError": "formats",
     "iter_stereo_video": "stream",
 }
 
@@ -33,6 +34,7 @@ __all__ = [
 if TYPE_CHECKING:
     from .calibration import StereoCalibration
     from .estimator import DepthEstimator, StereoResult
+    from .formats import OutputError
     from .rectification import StereoRectifier
     from .session import StereoSession
     from .stream import iter_stereo_video

@@ -1,8 +1,10 @@
 """``rresm-infer LEFT RIGHT --calib cam.yaml``: depth maps for a stereo pair, two folders of pairs, or a video.
 
 Every SDK error and usage error ends the run with one line on stderr, ``rresm-infer: error: <message>``, and exit
-status 2; files are written whole or not at all. Anything else (a bug) is one ``internal error`` line and exit
-status 1; set RRESM_INFER_TRACEBACK=1 to see the traceback instead.
+status 2; files are written whole or not at all, a pair's files all together. Anything else (a bug) is one
+``internal error`` line and exit status 1; set RRESM_INFER_TRACEBACK=1 to see the traceback instead. SIGINT and
+SIGTERM stop the run between two library calls: the pair being written is finished or left as before, no
+temporaries stay, one line says so and the exit status is 128 + the signal's number (130, 143).
 """
 from __future__ import annotations
 
@@ -10,15 +12,19 @@ import json
 import logging
 import os
 import re
+import signal
 import sys
+import threading
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import click
 import numpy as np
 
 from .errors import ImageError, RRESMError
-from .formats import IMAGE_SUFFIXES
+from .formats import IMAGE_SUFFIXES, check_output_folder, run_when_writes_end
+from .images import DEFAULT_MAX_PIXELS
 
 PROG = "rresm-infer"
 EXIT_ERROR = 2
@@ -26,6 +32,38 @@ EXIT_INTERNAL = 1
 PROVIDERS = ("auto", "cpu", "cuda", "tensorrt", "openvino", "openvino-bf16")
 
 Pair = tuple[str, "np.ndarray | Path", "np.ndarray | Path", str, str]  # stem, left, right, left name, right name
+
+
+class Stopped(BaseException):
+    """SIGINT or SIGTERM, raised where the main thread is; a BaseException so no ``except Exception`` swallows it,
+    and not KeyboardInterrupt, which click would turn into an extra blank line and "Aborted!"."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_stopped(signum: int, frame: object) -> None:
+    def stop() -> None:
+        raise Stopped(signum)
+
+    if not run_when_writes_end(stop):  # a pair being written is finished first
+        stop()
+
+
+@contextmanager
+def stop_signals_raise() -> Iterator[None]:
+    """SIGINT and SIGTERM raise :class:`Stopped` in the block, so cleanup (``finally``, temporaries) runs; while a
+    pair's files are written the stop waits until the pair is whole (``formats.run_when_writes_end``)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, _raise_stopped) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 class OneLineErrors(click.Command):
@@ -39,7 +77,12 @@ class OneLineErrors(click.Command):
     def main(self, *args, **kwargs):  # type: ignore[override]
         kwargs["standalone_mode"] = False
         try:
-            rc = super().main(*args, **kwargs)
+            with stop_signals_raise():
+                rc = super().main(*args, **kwargs)
+        except Stopped as e:
+            name = signal.Signals(e.signum).name
+            _fail(f"stopped by {name}; every output written is whole, no partial pair or temporary is left",
+                  prog=self.prog, status=128 + e.signum)
         except click.exceptions.Abort:
             click.echo(f"{self.prog}: error: aborted", err=True)
             sys.exit(130)
@@ -69,6 +112,21 @@ def check_alpha(ctx: click.Context | None, param: click.Parameter | None, value:
     rather than a silently odd rectification."""
     if value != -1 and not 0 <= value <= 1:
         raise click.BadParameter(f"{value:g} is not -1 or in 0..1", ctx=ctx, param=param)
+    return value
+
+
+def check_output(ctx: click.Context | None, param: click.Parameter | None, value: str) -> Path:
+    """-o as a Path, refused when empty (Path("") would be the current folder) or not a writable folder, before
+    any model is loaded or pair run."""
+    try:
+        return check_output_folder(value)
+    except RRESMError as e:
+        raise click.BadParameter(str(e), ctx=ctx, param=param) from None
+
+
+def check_max_pixels_option(ctx: click.Context | None, param: click.Parameter | None, value: int) -> int:
+    if value < 1:
+        raise click.BadParameter(f"{value} is not a positive number of pixels", ctx=ctx, param=param)
     return value
 
 
@@ -135,7 +193,8 @@ def collect_pairs(left: Path, right: Path | None, stacked: str | None) -> tuple[
     if right is None:
         raise click.UsageError("missing argument RIGHT (or use --stacked vertical|horizontal with one video)")
     if left.is_dir() != right.is_dir():
-        raise click.UsageError("LEFT and RIGHT must both be image files, both folders, or both videos")
+        folder, other = (left, right) if left.is_dir() else (right, left)
+        raise ImageError(f"is a folder but {other} is not; give two image files, two folders or two videos", folder)
     if left.is_dir():
         lefts, rights = _images_in(left), _images_in(right)
         if not lefts:
@@ -161,7 +220,7 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
 @click.argument("right", type=click.Path(path_type=Path), required=False)
 @click.option("--calib", type=click.Path(path_type=Path), help="Stereo calibration (SCARED yaml or JSON). "
               "Without it the inputs must already be rectified.")
-@click.option("-o", "--output", type=click.Path(path_type=Path), default=Path("rresm_out"), show_default=True,
+@click.option("-o", "--output", type=str, default="rresm_out", show_default=True, callback=check_output,
               help="Output folder.")
 @click.option("--model", type=click.Path(path_type=Path), help="ONNX model (default: the installed one).")
 @click.option("--provider", type=click.Choice(PROVIDERS), default="auto", show_default=True)
@@ -179,8 +238,11 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
               help="Skip the check that the rectified rows line up (it warns when the calibration does not fit).")
 @click.option("--stacked", type=click.Choice(["vertical", "horizontal"]),
               help="LEFT is one video with both views per frame (vertical: left on top, as SCARED rgb.mp4).")
+@click.option("--max-pixels", type=int, default=DEFAULT_MAX_PIXELS, show_default=True,
+              callback=check_max_pixels_option,
+              help="Largest image (width x height, per view) accepted; the network needs ~1 KB of memory a pixel.")
 def main(left, right, calib, output, model, provider, alpha, scale, focal_px, baseline_mm, as_json,
-         save_rectified, ply, no_alignment_check, stacked) -> None:
+         save_rectified, ply, no_alignment_check, stacked, max_pixels) -> None:
     """Depth in millimetres from a stereo endoscope pair: LEFT RIGHT images, folders of images, or videos.
 
     Folders pair by file name: the same names on both sides, or names that differ only by a left/right word
@@ -201,7 +263,7 @@ def main(left, right, calib, output, model, provider, alpha, scale, focal_px, ba
     total, pairs = collect_pairs(left, right, stacked)
     estimator = DepthEstimator(
         model=model, calibration=calib, providers=provider, alpha=alpha, scale=scale,
-        focal_px=focal_px, baseline_mm=baseline_mm, alignment_check=not no_alignment_check,
+        focal_px=focal_px, baseline_mm=baseline_mm, alignment_check=not no_alignment_check, max_pixels=max_pixels,
     )
     report = []
     progress = tqdm(pairs, total=total, unit="pair", file=sys.stderr, disable=as_json or total == 1)

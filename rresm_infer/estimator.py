@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,9 +23,9 @@ from .calibration import StereoCalibration, geometry_problem
 from .depth import depth_and_valid, image_evidence, points_from_disparity, q_matrix, valid_disparity
 from .errors import CalibrationError, ImageError, InferenceError
 from .formats import PNG_SCALE
-from .images import check_color_order, convert_color_order, load_pair
+from .images import DEFAULT_MAX_PIXELS, check_color_order, check_max_pixels, convert_color_order, load_pair
 from .padding import pad_to_multiple, padding_for, resize_disparity, resize_image, scaled_size, unpad
-from .rectification import StereoRectifier
+from .rectification import MAX_CACHED_RECTIFIERS, StereoRectifier
 from .session import default_model_path, open_session
 
 log = logging.getLogger(__name__)
@@ -114,6 +115,9 @@ class DepthEstimator:
     OpenVINO (``pip install 'rresm-infer[openvino]'``): ``providers="openvino"`` runs the same graph through
     OpenVINO's CPU runtime in f32, ``"openvino-bf16"`` in bf16 (faster, less exact: see the README's Speed section);
     ``intra_op_threads`` sets its thread count. Neither is ever chosen by ``"auto"``.
+
+    ``max_pixels`` (per view, default ``images.DEFAULT_MAX_PIXELS``, DCI 4K) refuses larger images from their header,
+    before they are decoded or reach the network.
     """
 
     def __init__(
@@ -134,7 +138,9 @@ class DepthEstimator:
         trt_fp16_enable: bool = True,
         trt_engine_cache_path: str | Path | None = None,
         io_binding: bool | None = None,
+        max_pixels: int = DEFAULT_MAX_PIXELS,
     ) -> None:
+        self.max_pixels = check_max_pixels(max_pixels)  # per view; see rresm_infer.images
         self.alignment_check = bool(alignment_check)
         self.color_order = check_color_order(color_order)
         if not (0 < scale <= 1):
@@ -157,7 +163,7 @@ class DepthEstimator:
             self.model_path, providers=providers, intra_op_threads=intra_op_threads,
             trt_fp16_enable=trt_fp16_enable, trt_engine_cache_path=trt_engine_cache_path, io_binding=io_binding,
         )
-        self._rectifiers: dict[tuple[int, int], StereoRectifier] = {}
+        self._rectifiers: OrderedDict[tuple[int, int], StereoRectifier] = OrderedDict()  # LRU, bounded
         self._lock = threading.Lock()
         if warmup or warmup_size is not None:
             self.warmup(warmup_size)
@@ -167,7 +173,8 @@ class DepthEstimator:
         return self.session.providers
 
     def rectifier(self, image_size: tuple[int, int]) -> StereoRectifier:
-        """The (cached) rectifier for this (width, height); requires a calibration."""
+        """The (cached) rectifier for this (width, height); requires a calibration. The MAX_CACHED_RECTIFIERS most
+        recently used sizes stay cached, so a folder of mixed sizes does not grow memory without bound."""
         if self.calibration is None:
             raise CalibrationError("no calibration was given")
         with self._lock:
@@ -175,6 +182,10 @@ class DepthEstimator:
             if rect is None:
                 rect = StereoRectifier(self.calibration, image_size, alpha=self.alpha)
                 self._rectifiers[image_size] = rect
+                while len(self._rectifiers) > MAX_CACHED_RECTIFIERS:
+                    self._rectifiers.popitem(last=False)
+            else:
+                self._rectifiers.move_to_end(image_size)
             return rect
 
     def warmup(self, image_size: tuple[int, int] | None = None) -> None:
@@ -205,7 +216,7 @@ class DepthEstimator:
 
     def predict(self, left: ImageSource, right: ImageSource) -> StereoResult:
         timings: dict[str, float] = {}
-        left_img, right_img = load_pair(left, right, self.color_order)
+        left_img, right_img = load_pair(left, right, self.color_order, self.max_pixels)
         h, w = left_img.shape[:2]
         if self.calibration is not None and self.calibration.image_size not in (None, (w, h)):
             cw, ch = self.calibration.image_size

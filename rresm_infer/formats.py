@@ -7,17 +7,120 @@
 from __future__ import annotations
 
 import os
+import stat
+import sys
 import tempfile
+import threading
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from .errors import ImageError
+from .errors import ImageError, RRESMError
 
 PNG_SCALE = 256.0
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 DISPARITY_SUFFIXES = (".png", ".pfm", ".npy", ".tiff", ".tif")
+
+
+class OutputError(RRESMError, OSError):
+    """An output file or folder cannot be written (not a folder, no permission, disk full, in the way)."""
+
+
+_FILE_KINDS = (
+    (stat.S_ISDIR, "a directory"),
+    (stat.S_ISFIFO, "a FIFO (named pipe)"),
+    (stat.S_ISCHR, "a character device (such as /dev/zero)"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISSOCK, "a socket"),
+    (stat.S_ISREG, "a regular file"),
+)
+
+
+def file_kind(mode: int) -> str:
+    """What a non-regular ``st_mode`` is, in words for an error message."""
+    return next((name for test, name in _FILE_KINDS if test(mode)), "an unknown kind of file")
+
+
+def require_regular_file(path: str | Path, error: type[RRESMError], what: str) -> os.stat_result:
+    """The stat of ``path`` (links followed), or ``error`` naming it when it is missing or not a regular file.
+
+    Checked before anything opens the file: opening a FIFO blocks until a writer comes, and /dev/zero (or a link
+    named ``left.png`` to it) reads until memory runs out.
+    """
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise error(f"{what} file not found", path) from None
+    except OSError as e:
+        raise error(f"cannot read {what} ({e.strerror or e})", path) from None
+    if not stat.S_ISREG(st.st_mode):
+        raise error(f"{what} is {file_kind(st.st_mode)}, not a regular file", path)
+    return st
+
+
+def read_regular_file(path: str | Path, error: type[RRESMError], what: str, max_bytes: int) -> bytes:
+    """The bytes of a regular file of at most ``max_bytes``, never blocking and never reading without bound.
+
+    Opened with O_NONBLOCK and checked again on the open descriptor, so a FIFO swapped in after the stat cannot
+    block either.
+    """
+    st = require_regular_file(path, error, what)
+    if st.st_size > max_bytes:
+        raise error(f"{what} file is {st.st_size} bytes, more than the {max_bytes} any accepted {what} needs", path)
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except OSError as e:
+        raise error(f"cannot read {what} ({e.strerror or e})", path) from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise error(f"{what} is {file_kind(os.fstat(fd).st_mode)}, not a regular file", path)
+        with open(fd, "rb", closefd=False) as f:
+            data = f.read(max_bytes + 1)
+    except OSError as e:
+        raise error(f"cannot read {what} ({e.strerror or e})", path) from None
+    finally:
+        os.close(fd)
+    if len(data) > max_bytes:
+        raise error(f"{what} file grew past {max_bytes} bytes while being read", path)
+    return data
+
+
+# C libraries (libpng, libjpeg, OpenCV's and OpenVINO's loggers) write to file descriptor 2 itself, below Python;
+# one capture at a time redirects it.
+_STDERR_LOCK = threading.Lock()
+_CAPTURE_LIMIT = 8192
+
+
+@contextmanager
+def c_stderr_captured() -> Iterator[list[str]]:
+    """File descriptor 2 sent to a temporary file for the block; the list gets what was written there.
+
+    Every failure the SDK reports is one line; a C library's own ``libpng error: ...`` or coloured log line
+    printed before it would make two. Callers fold the captured text into their error where it helps. Other
+    threads' stderr writes during the block land here too, so blocks are kept to one library call.
+    """
+    said: list[str] = []
+    with _STDERR_LOCK:
+        try:
+            saved = os.dup(2)
+        except OSError:  # fd 2 closed, or no descriptors left: nothing to protect
+            yield said
+            return
+        try:
+            with tempfile.TemporaryFile() as sink:
+                sys.stderr.flush()
+                os.dup2(sink.fileno(), 2)
+                try:
+                    yield said
+                finally:
+                    os.dup2(saved, 2)
+                    sink.seek(0)
+                    said.append(sink.read(_CAPTURE_LIMIT).decode("utf-8", "replace"))
+        finally:
+            os.close(saved)
 
 
 def _new_file_mode() -> int:
@@ -35,14 +138,21 @@ def _new_file_mode() -> int:
     return 0o666 & ~umask
 
 
-def atomic_write(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to a temporary name beside ``path``, then rename: a reader never sees half a file.
+def _write_error(e: OSError, path: Path) -> OutputError:
+    """An OSError from writing ``path`` (or its hidden temporary) as one line naming ``path`` itself."""
+    return OutputError(f"cannot write output ({e.strerror or e})", path)
+
+
+def _write_temp(path: Path, data: bytes) -> Path:
+    """``data`` in a new hidden temporary beside ``path`` (same folder, so the rename cannot cross devices).
 
     mkstemp creates the file 0600; it gets the usual umask-respecting mode before the rename, so outputs are as
     readable as any other file the user writes.
     """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+    except OSError as e:
+        raise _write_error(e, path) from None
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -51,10 +161,175 @@ def atomic_write(path: str | Path, data: bytes) -> None:
                 os.fchmod(f.fileno(), _new_file_mode())
             else:
                 os.chmod(tmp, _new_file_mode())
-        os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(e, OSError) and not isinstance(e, OutputError):
+            raise _write_error(e, path) from None
         raise
+    return Path(tmp)
+
+
+def _replace(tmp: Path, path: Path) -> None:
+    try:
+        os.replace(tmp, path)
+    except OSError as e:
+        raise _write_error(e, path) from None
+
+
+def atomic_write(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to a temporary name beside ``path``, then rename: a reader never sees half a file.
+
+    Failures are an OutputError (also an OSError) naming ``path``, never the hidden temporary.
+    """
+    path = Path(path)
+    tmp = _write_temp(path, data)
+    try:
+        _replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+class _StopDeferral:
+    """How many groups of writes are in progress, and the stop a signal handler queued meanwhile."""
+
+    def __init__(self) -> None:
+        self.depth = 0
+        self.pending: Callable[[], None] | None = None
+        self.lock = threading.Lock()  # for writers in several threads; the handler only reads depth
+
+
+_DEFERRAL = _StopDeferral()
+
+
+def run_when_writes_end(stop: Callable[[], None]) -> bool:
+    """For a SIGINT/SIGTERM handler: while a group of files is being written, keep ``stop`` (which raises) for the
+    moment the group is whole and return True; else return False and let the handler stop at once.
+
+    Masking the signals would not do: Python runs handlers in the main thread whichever thread (onnxruntime's
+    workers among them) the kernel delivered the signal to.
+    """
+    if _DEFERRAL.depth == 0:
+        return False
+    _DEFERRAL.pending = stop
+    return True
+
+
+@contextmanager
+def signals_deferred() -> Iterator[None]:
+    """A block whose files are never cut in half by a stop request of a handler that uses
+    :func:`run_when_writes_end`: the queued stop runs when the outermost block ends."""
+    with _DEFERRAL.lock:
+        _DEFERRAL.depth += 1
+    try:
+        yield
+    finally:
+        with _DEFERRAL.lock:
+            _DEFERRAL.depth -= 1
+            stop = _DEFERRAL.pending if _DEFERRAL.depth == 0 else None
+            if stop is not None:
+                _DEFERRAL.pending = None
+        if stop is not None:
+            stop()
+
+
+def _check_replaceable(path: Path) -> None:
+    """A directory where an output goes fails the rename; found before anything is written or moved."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    except OSError as e:
+        raise _write_error(e, path) from None
+    if stat.S_ISDIR(st.st_mode):
+        raise OutputError("is a directory in the way of an output file; move it away", path)
+
+
+def _backup(path: Path) -> Path | None:
+    """A hard link to the file now at ``path``, to put back if a later rename of the group fails."""
+    if not os.path.lexists(path):
+        return None
+    backup = Path(tempfile.mktemp(dir=path.parent, prefix=f".{path.name}.", suffix=".old"))
+    try:
+        os.link(path, backup, follow_symlinks=False)
+    except OSError:  # no hard links here (some network or FAT file systems): the group is then only best-effort
+        return None
+    return backup
+
+
+def _replace_all(temps: Mapping[Path, Path]) -> None:
+    """Rename every temporary onto its output; if one fails, the ones already moved are undone."""
+    moved: list[tuple[Path, Path | None]] = []
+    try:
+        for path, tmp in temps.items():
+            backup = _backup(path)
+            try:
+                _replace(tmp, path)
+            except BaseException:
+                if backup is not None:
+                    backup.unlink(missing_ok=True)
+                raise
+            moved.append((path, backup))
+    except BaseException:
+        for path, backup in reversed(moved):
+            if backup is not None:
+                os.replace(backup, path)
+            else:
+                path.unlink(missing_ok=True)
+        raise
+    finally:
+        for _, backup in moved:
+            if backup is not None:
+                backup.unlink(missing_ok=True)
+
+
+def write_all_or_nothing(files: Mapping[str | Path, bytes]) -> list[Path]:
+    """Write a group of files (one pair's outputs) so that afterwards either all are new or all are as before.
+
+    Every file goes to a hidden temporary beside its output first; only when all are written are they renamed
+    into place, and a failed rename undoes the earlier ones from hard-link backups. A stop request (SIGINT,
+    SIGTERM through a handler that uses :func:`run_when_writes_end`, as rresm-infer's) waits meanwhile
+    (:func:`signals_deferred`), so it never leaves a partial group or a temporary.
+    Returns the paths, in the given order.
+    """
+    paths = [Path(p) for p in files]
+    temps: dict[Path, Path] = {}
+    with signals_deferred():
+        try:
+            for path in paths:
+                _check_replaceable(path)
+            for path, data in zip(paths, files.values()):
+                temps[path] = _write_temp(path, data)
+            _replace_all(temps)
+        finally:
+            for tmp in temps.values():
+                tmp.unlink(missing_ok=True)
+    return paths
+
+
+def check_output_folder(folder: str | Path) -> Path:
+    """``folder`` as a Path, once it is (or can be created as) a writable directory; else an OutputError naming it.
+
+    Checked before any inference, so a bad ``-o`` costs no run; nothing is created here. An empty name is
+    refused: Path("") is the current directory, which nobody means by it.
+    """
+    if not str(folder).strip():
+        raise OutputError("the output folder name is empty; give a folder such as rresm_out")
+    path = Path(folder)
+    existing = path
+    while not os.path.lexists(existing) and existing != existing.parent:
+        existing = existing.parent
+    try:
+        st = os.stat(existing)
+    except OSError as e:  # e.g. a dangling symlink on the way
+        raise OutputError(f"cannot use output folder ({e.strerror or e})", path) from None
+    if not stat.S_ISDIR(st.st_mode):
+        if existing == path:
+            raise OutputError(f"output folder is {file_kind(st.st_mode)}, not a folder", path)
+        raise OutputError(f"output folder cannot be created ({existing} is {file_kind(st.st_mode)})", path)
+    if not os.access(existing, os.W_OK | os.X_OK):
+        what = "output folder is not writable" if existing == path else f"cannot create output folder in {existing}"
+        raise OutputError(f"{what} (permission denied)", path)
+    return path
 
 
 def encode_uint16_png(values: np.ndarray, scale: float = PNG_SCALE) -> bytes:

@@ -11,20 +11,37 @@ What is accepted, and why (anything else is an ImageError naming the file):
   stored in 16 bits, which full-range scaling would turn into a nearly black frame and a plausible-looking but
   meaningless disparity.
 - Float, signed and other pixel types, and 2-channel arrays: refused; their range is not knowable.
+
+Files are read only when they are regular files (a FIFO would block, /dev/zero read without end), and only after
+the header's width x height (PNG IHDR, JPEG SOF, TIFF IFD0, BMP) is within ``max_pixels`` per view. The default,
+:data:`DEFAULT_MAX_PIXELS`, is DCI 4K (4096 x 2160), the largest sensor of current surgical endoscopes: the network
+needs about 1 KB of memory per pixel (840 bytes measured at 512x640), so that is ~9 GB; pass ``max_pixels`` (or
+``rresm-infer --max-pixels``) to go beyond it. Decoders' own messages (libpng, libjpeg write to stderr) are
+captured and folded into the one-line ImageError.
 """
 from __future__ import annotations
 
+import struct
+import zlib
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from .errors import ImageError
+from .formats import c_stderr_captured, read_regular_file
 
 COLOR_ORDERS = ("BGR", "RGB")
-_PNG_END = b"IEND\xaeB`\x82"
 _LOW_BITS_MAX = 4095  # the largest value of 12-bit data
 _JPEG_END = b"\xff\xd9"
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+DEFAULT_MAX_PIXELS = 4096 * 2160
+# The most bytes a file of max_pixels can need: uncompressed 16-bit RGBA (8 bytes a pixel) plus room for metadata.
+_BYTES_PER_PIXEL_BOUND = 8
+_METADATA_ALLOWANCE = 1 << 20
+# JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic); C4, C8 and CC are other segments.
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+_JPEG_STANDALONE = frozenset([0x01, *range(0xD0, 0xD8)])
 
 
 def check_color_order(color_order: str) -> str:
@@ -34,22 +51,34 @@ def check_color_order(color_order: str) -> str:
     return order
 
 
-def load_image(source: str | Path | np.ndarray, color_order: str = "BGR") -> np.ndarray:
+def check_max_pixels(max_pixels: int) -> int:
+    """A pixel limit must be a positive integer; a float such as 1e8 is taken when it is a whole number."""
+    if isinstance(max_pixels, bool) or not float(max_pixels).is_integer() or max_pixels < 1:
+        raise ValueError(f"max_pixels must be a positive integer, got {max_pixels!r}")
+    return int(max_pixels)
+
+
+def load_image(
+    source: str | Path | np.ndarray, color_order: str = "BGR", max_pixels: int = DEFAULT_MAX_PIXELS
+) -> np.ndarray:
     """Read or accept an image as uint8 H x W x 3 in ``color_order``.
 
     Files are decoded with OpenCV (BGR) and reordered if RGB is asked for. Arrays are taken to be in
     ``color_order`` already. See the module docstring for which kinds are converted and which refused.
     """
-    return _load(source, check_color_order(color_order))[0]
+    return _load(source, check_color_order(color_order), check_max_pixels(max_pixels))[0]
 
 
 def load_pair(
-    left: str | Path | np.ndarray, right: str | Path | np.ndarray, color_order: str = "BGR"
+    left: str | Path | np.ndarray,
+    right: str | Path | np.ndarray,
+    color_order: str = "BGR",
+    max_pixels: int = DEFAULT_MAX_PIXELS,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Both views of a stereo pair, checked to be of the same size and the same kind (bit depth, colour/grey)."""
-    order = check_color_order(color_order)
-    left_img, left_kind = _load(left, order)
-    right_img, right_kind = _load(right, order)
+    order, limit = check_color_order(color_order), check_max_pixels(max_pixels)
+    left_img, left_kind = _load(left, order, limit)
+    right_img, right_kind = _load(right, order, limit)
     right_name = None if isinstance(right, np.ndarray) else right
     if left_img.shape != right_img.shape:
         (lh, lw), (rh, rw) = left_img.shape[:2], right_img.shape[:2]
@@ -62,14 +91,25 @@ def load_pair(
     return left_img, right_img
 
 
-def _load(source: str | Path | np.ndarray, order: str) -> tuple[np.ndarray, str]:
+def _load(source: str | Path | np.ndarray, order: str, max_pixels: int) -> tuple[np.ndarray, str]:
     """(uint8 H x W x 3 in ``order``, a description of the source's kind such as "8-bit colour")."""
     if isinstance(source, np.ndarray):
+        if source.ndim >= 2:
+            _check_pixels(source.shape[1], source.shape[0], max_pixels, "array")
         return to_uint8_3channel(source, order, name="array"), _kind(source)
     path = Path(source)
-    image = _read_file(path)
+    image = _read_file(path, max_pixels)
     converted = to_uint8_3channel(image, "BGR", name=str(path))
     return convert_color_order(converted, "BGR", order), _kind(image)
+
+
+def _check_pixels(width: int, height: int, max_pixels: int, name: str | Path) -> None:
+    if width * height > max_pixels:
+        raise ImageError(
+            f"image is {width}x{height} = {width * height / 1e6:.1f} MP, more than max_pixels {max_pixels} "
+            f"({max_pixels / 1e6:.1f} MP; raise it with max_pixels / --max-pixels if the memory is there)",
+            name,
+        )
 
 
 def _kind(image: np.ndarray) -> str:
@@ -78,28 +118,130 @@ def _kind(image: np.ndarray) -> str:
     return f"{bits}-bit {'greyscale' if grey else 'colour'}"
 
 
-def _read_file(path: Path) -> np.ndarray:
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise ImageError("image file not found", path) from None
-    except OSError as e:
-        raise ImageError(f"cannot read image ({e.strerror or e})", path) from None
+def _read_file(path: Path, max_pixels: int) -> np.ndarray:
+    data = read_regular_file(path, ImageError, "image", max_pixels * _BYTES_PER_PIXEL_BOUND + _METADATA_ALLOWANCE)
     if not data:
         raise ImageError("image file is empty", path)
-    # OpenCV decodes a truncated JPEG into a half-grey image with only a warning on stderr; check the end marker.
-    # Some cameras append a little metadata after it, hence a window rather than the last two bytes.
-    if data[:3] == b"\xff\xd8\xff" and _JPEG_END not in data[-1024:]:
-        raise ImageError("JPEG file is truncated (no end-of-image marker)", path)
-    if data[:8] == b"\x89PNG\r\n\x1a\n" and _PNG_END not in data[-32:]:
-        raise ImageError("PNG file is truncated (no IEND chunk)", path)
+    size = _header_size(data, path)
+    if size is not None:
+        _check_pixels(*size, max_pixels, path)
     try:
-        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        image, said = _decode_quietly(data)
     except cv2.error as e:  # e.g. a header that declares more pixels than OpenCV's decoding limit
         raise ImageError(f"not a readable image ({_cv_reason(e)})", path) from None
     if image is None or image.size == 0:
-        raise ImageError("not a readable image (unknown format or corrupt data)", path)
+        detail = f"; the decoder said: {said}" if said else ""
+        raise ImageError(f"not a readable image (unknown format or corrupt data{detail})", path)
+    _check_pixels(image.shape[1], image.shape[0], max_pixels, path)  # formats without a header parser here
     return image
+
+
+def _header_size(data: bytes, path: Path) -> tuple[int, int] | None:
+    """(width, height) the header declares, checked for truncation on the way; None for other formats."""
+    if data.startswith(_PNG_SIGNATURE):
+        return _png_size(data, path)
+    if data.startswith(b"\xff\xd8\xff"):
+        return _jpeg_size(data, path)
+    if data[:4] in (b"II*\x00", b"MM\x00*"):
+        return _tiff_size(data)
+    if data.startswith(b"BM") and len(data) >= 26:
+        header = int.from_bytes(data[14:18], "little")
+        if header == 12:
+            return struct.unpack("<HH", data[18:22])
+        width, height = struct.unpack("<ii", data[18:26])
+        return abs(width), abs(height)
+    return None
+
+
+def _png_size(data: bytes, path: Path) -> tuple[int, int]:
+    """IHDR's size, after walking the chunks to IEND with their CRCs: libpng would otherwise print its own
+    ``libpng error`` for a bad CRC, and a file cut short would decode as a partly grey image. Bytes after IEND
+    (padding, appended text) are ignored, as libpng ignores them."""
+    pos, size = len(_PNG_SIGNATURE), None
+    while pos + 12 <= len(data):
+        length, kind = struct.unpack(">I4s", data[pos : pos + 8])
+        end = pos + 12 + length
+        if end > len(data):
+            break
+        (crc,) = struct.unpack(">I", data[end - 4 : end])
+        if zlib.crc32(data[pos + 4 : end - 4]) != crc:
+            name = kind.decode("latin-1") if kind.isalpha() else repr(kind)
+            raise ImageError(f"not a readable image (PNG chunk {name} at byte {pos} has a bad CRC)", path)
+        if kind == b"IHDR" and length >= 8:
+            size = struct.unpack(">II", data[pos + 8 : pos + 16])
+        if kind == b"IEND":
+            if size is None:
+                raise ImageError("not a readable image (PNG without an IHDR chunk)", path)
+            return size
+        pos = end
+    if b"IEND" not in data:
+        raise ImageError("PNG file is truncated (no IEND chunk)", path)
+    raise ImageError(f"not a readable image (PNG chunks corrupt at byte {pos})", path)
+
+
+def _jpeg_size(data: bytes, path: Path) -> tuple[int, int]:
+    """SOF's size, walking the segments to the first scan; the file must hold an end-of-image marker after the
+    scan starts (OpenCV decodes a truncated JPEG into a half-grey image with only a warning on stderr). Trailers
+    after it, of any length, are accepted."""
+    pos, size = 2, None
+    while pos + 4 <= len(data):
+        if data[pos] != 0xFF:
+            raise ImageError(f"not a readable image (JPEG segments corrupt at byte {pos})", path)
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in _JPEG_STANDALONE:
+            pos += 2
+            continue
+        (length,) = struct.unpack(">H", data[pos + 2 : pos + 4])
+        if marker in _JPEG_SOF and pos + 9 <= len(data):
+            height, width = struct.unpack(">HH", data[pos + 5 : pos + 9])
+            size = (width, height)
+        if marker == 0xDA:  # start of scan: the entropy-coded data follows
+            if size is None:
+                raise ImageError("not a readable image (JPEG scan before any frame header)", path)
+            if data.find(_JPEG_END, pos) < 0:
+                break
+            return size
+        pos += 2 + length
+    raise ImageError("JPEG file is truncated (no end-of-image marker)", path)
+
+
+def _tiff_size(data: bytes) -> tuple[int, int] | None:
+    """ImageWidth and ImageLength of the first IFD; None where they cannot be read (libtiff then decides)."""
+    order = "<" if data[:2] == b"II" else ">"
+    try:
+        (offset,) = struct.unpack(order + "I", data[4:8])
+        (count,) = struct.unpack(order + "H", data[offset : offset + 2])
+        found: dict[int, int] = {}
+        for i in range(count):
+            entry = data[offset + 2 + 12 * i : offset + 14 + 12 * i]
+            tag, kind = struct.unpack(order + "HH", entry[:4])
+            if tag in (256, 257):
+                short = kind == 3
+                found[tag] = struct.unpack(order + ("H" if short else "I"), entry[8:10] if short else entry[8:12])[0]
+    except struct.error:
+        return None
+    return (found[256], found[257]) if len(found) == 2 else None
+
+
+def _decode_quietly(data: bytes) -> tuple[np.ndarray | None, str]:
+    """cv2.imdecode with what the C libraries print caught: (image or None, their error line or "").
+
+    libpng and libjpeg print to stderr below Python (``libpng error: ...``) before OpenCV returns None; a caller
+    of this SDK gets one line, so their words are folded into the ImageError instead.
+    """
+    with c_stderr_captured() as said:
+        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    return image, _decoder_reason("".join(said))
+
+
+def _decoder_reason(said: str) -> str:
+    """The decoder's error line (``libpng error: ...`` before warnings), one line, or ""."""
+    lines = [" ".join(line.split()) for line in said.splitlines() if line.strip()]
+    errors = [line for line in lines if "error" in line.lower()]
+    return (errors or lines or [""])[0][:200]
 
 
 def _cv_reason(e: cv2.error) -> str:

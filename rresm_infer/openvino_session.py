@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import re
 import threading
 from collections import OrderedDict
 from collections.abc import Mapping
@@ -25,8 +26,9 @@ from types import MappingProxyType
 import numpy as np
 
 from .errors import InferenceError, ModelError, ProviderError
-from .session import (INPUT_NAMES, OUTPUT_NAME, ModelMetadata, _check_file, _first_line, check_metadata, check_pair,
-                      int_metadata)
+from .formats import c_stderr_captured
+from .session import (INPUT_NAMES, MAX_PAD_MULTIPLE, OUTPUT_NAME, ModelMetadata, _check_file, _first_line,
+                      check_metadata, check_pair, int_metadata)
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +44,18 @@ def _openvino():
     except ImportError:
         raise ProviderError("OpenVINO is not installed (pip install 'rresm-infer[openvino]')") from None
     return openvino
+
+
+# The lines of an OpenVINO exception that say where in OpenVINO's sources it was raised, not what went wrong.
+_OPENVINO_WHERE = re.compile(r"^(Exception from \S+:\d+:|Check '.*' failed at \S+:\d+:)$")
+
+
+def openvino_reason(e: BaseException) -> str:
+    """An OpenVINO exception's message in one line: its text lines without the source locations that start it
+    (``Exception from src/inference/src/cpp/core.cpp:84:`` alone says nothing)."""
+    lines = [" ".join(line.split()) for line in str(e).splitlines()]
+    useful = [line.rstrip(":") for line in lines if line and not _OPENVINO_WHERE.match(line)]
+    return "; ".join(useful)[:300] if useful else _first_line(e)
 
 
 class OpenVINOSession(ModelMetadata):
@@ -62,9 +76,10 @@ class OpenVINOSession(ModelMetadata):
         if precision == "bf16" and "BF16" not in self._core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
             raise ProviderError("this CPU has no bf16 support in OpenVINO (OPTIMIZATION_CAPABILITIES lacks BF16)")
         try:
-            self._model = self._core.read_model(str(self.path))
+            with c_stderr_captured():  # its TensorFlow frontend logs parse errors on stderr while probing formats
+                self._model = self._core.read_model(str(self.path))
         except Exception as e:
-            raise ModelError(f"OpenVINO cannot load the model ({_first_line(e)})", self.path) from None
+            raise ModelError(f"OpenVINO cannot load the model ({openvino_reason(e)})", self.path) from None
         self.precision = precision
         self._config = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY"}
         if threads is not None:
@@ -74,7 +89,7 @@ class OpenVINOSession(ModelMetadata):
         self._check_contract()
         framework = self._model.get_rt_info()["framework"] if self._model.has_rt_info("framework") else {}
         self.metadata: Mapping[str, str] = MappingProxyType({k: v.astype(str) for k, v in framework.items()})
-        self.pad_multiple = int_metadata(self.metadata, "pad_multiple", self.path)
+        self.pad_multiple = int_metadata(self.metadata, "pad_multiple", self.path, MAX_PAD_MULTIPLE)
         self.max_disparity = int_metadata(self.metadata, "max_disparity", self.path)
         check_metadata(self.metadata, self.path)
         self._lock = threading.Lock()
@@ -118,7 +133,7 @@ class OpenVINOSession(ModelMetadata):
 
     def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """N x 3 x H x W float32 RGB [0, 1] pair -> N x 1 x H x W float32 disparity."""
-        check_pair(left, right, self.pad_multiple)
+        check_pair(left, right, self.pad_multiple, self.path)
         try:
             compiled, requests = self._compiled_for(tuple(left.shape))
             try:
@@ -132,7 +147,7 @@ class OpenVINOSession(ModelMetadata):
             finally:
                 requests.put(request)
         except Exception as e:
-            raise InferenceError(f"OpenVINO run failed ({_first_line(e)})", self.path) from None
+            raise InferenceError(f"OpenVINO run failed ({openvino_reason(e)})", self.path) from None
         expected = (left.shape[0], 1, left.shape[2], left.shape[3])
         if disparity.shape != expected:
             raise InferenceError(f"model returned disparity of shape {disparity.shape}, expected {expected}", self.path)

@@ -14,6 +14,10 @@ from .calibration import StereoCalibration
 from .errors import CalibrationError, ImageError
 
 
+# Rectifiers (maps for one image size, ~24 bytes a pixel once built) a DepthEstimator keeps, least recently used
+# dropped first: a stream has one size, a folder of mixed sizes would otherwise keep the maps of every size.
+MAX_CACHED_RECTIFIERS = 8
+
 # A real camera's principal point lies near the image centre; outside the middle half of the image in either axis
 # the calibration was made at another resolution (a half-size video against a full-size calibration: cx/w ~ 0.93).
 _PRINCIPAL_POINT_RANGE = (0.25, 0.75)
@@ -31,6 +35,32 @@ def _check_principal_point(calibration: StereoCalibration, width: int, height: i
                 "another image size",
                 calibration.source,
             )
+    _check_not_resized(calibration, width, height)
+
+
+# A resized image moves the principal point off centre by the same factor in both axes: cx / ((w - 1) / 2) and
+# cy / ((h - 1) / 2) both equal 1/s. A real sensor's offset is a few percent and differs between the axes, so both
+# ratios beyond 1 +- _RESIZE_MIN_OFFSET and within _RESIZE_AGREEMENT of each other mean resized images.
+_RESIZE_MIN_OFFSET = 0.1
+_RESIZE_AGREEMENT = 0.03
+
+
+def _check_not_resized(calibration: StereoCalibration, width: int, height: int) -> None:
+    """Images resized (e.g. to 0.8x) against a calibration that records no size rectify without complaint but
+    give wrong depths; the principal point of both cameras gives the resize away."""
+    scales = []
+    for K in (calibration.K1, calibration.K2):
+        rx, ry = K[0, 2] / ((width - 1) / 2), K[1, 2] / ((height - 1) / 2)
+        if abs(rx - ry) > _RESIZE_AGREEMENT * max(rx, ry) or min(abs(rx - 1), abs(ry - 1)) < _RESIZE_MIN_OFFSET:
+            return
+        scales.append(2 / (rx + ry))
+    scale = sum(scales) / len(scales)
+    cw, ch = round(width / scale), round(height / scale)
+    raise CalibrationError(
+        f"images are {width}x{height} but both principal points sit where a {cw}x{ch} image has its centre: the "
+        f"images look resized ({scale:.2f}x); give them at the calibration's size",
+        calibration.source,
+    )
 
 
 class StereoRectifier:

@@ -18,8 +18,13 @@ import numpy as np
 import onnxruntime as ort
 
 from .errors import InferenceError, ModelError, ProviderError
+from .formats import require_regular_file
 
 log = logging.getLogger(__name__)
+# onnxruntime prints its own coloured warnings and errors on stderr unasked; every failure reaches the caller as one
+# of our errors instead (3 = errors only for the sessions' options, and the default logger used before them).
+_ORT_LOG_SEVERITY = 3
+ort.set_default_logger_severity(_ORT_LOG_SEVERITY)
 
 INPUT_NAMES = ("left", "right")
 OUTPUT_NAME = "disparity"
@@ -38,6 +43,13 @@ _CUDA_DEVICE_PROVIDERS = (_CUDA, _TRT)
 # models; building a 1280x1024 engine takes minutes, loading a cached one seconds.
 DEFAULT_TRT_ENGINE_CACHE_PATH = Path("~/.cache/rresm_infer/trt")
 _ONNX_MAGIC_MIN_BYTES = 16
+# A graph's padding multiple above this is no RRESM graph (the shipped one pads to 32): 100000 would pad every
+# frame to 100000 x 100000, a 112 GiB input.
+MAX_PAD_MULTIPLE = 256
+# Network memory per padded input pixel, batch 1: 840 bytes measured at 512x640 for the shipped graph (cost volume,
+# hourglass, onnxruntime's arena), rounded up. Inputs that need more than the machine has free are refused before
+# onnxruntime allocates: its allocation failure would read like a broken model.
+NETWORK_BYTES_PER_PIXEL = 1024
 
 ProviderSpec = str | tuple[str, Mapping[str, object]]
 
@@ -174,7 +186,7 @@ class StereoSession(ModelMetadata):
         options = ort.SessionOptions()
         if intra_op_threads is not None:
             options.intra_op_num_threads = int(intra_op_threads)
-        options.log_severity_level = 3  # onnxruntime's own warnings go to stderr unasked; we report ours
+        options.log_severity_level = _ORT_LOG_SEVERITY
         self._session = self._create(options, plan)
         self.providers: tuple[str, ...] = tuple(self._session.get_providers())
         if plan.required is not None and (not self.providers or self.providers[0] != plan.required):
@@ -189,7 +201,7 @@ class StereoSession(ModelMetadata):
         self._output_device = ("cuda", device_id) if first in _CUDA_DEVICE_PROVIDERS else ("cpu", 0)
         self._check_contract()
         self.metadata: Mapping[str, str] = MappingProxyType(dict(self._session.get_modelmeta().custom_metadata_map))
-        self.pad_multiple = int_metadata(self.metadata, "pad_multiple", self.path)
+        self.pad_multiple = int_metadata(self.metadata, "pad_multiple", self.path, MAX_PAD_MULTIPLE)
         self.max_disparity = int_metadata(self.metadata, "max_disparity", self.path)
         check_metadata(self.metadata, self.path)
 
@@ -240,7 +252,7 @@ class StereoSession(ModelMetadata):
 
     def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """N x 3 x H x W float32 RGB [0, 1] pair -> N x 1 x H x W float32 disparity."""
-        check_pair(left, right, self.pad_multiple)
+        check_pair(left, right, self.pad_multiple, self.path)
         try:
             if self.io_binding:
                 disparity = self._run_with_iobinding(left, right)
@@ -285,8 +297,8 @@ def open_session(
     return StereoSession(path, providers, intra_op_threads, **onnxruntime_options)
 
 
-def check_pair(left: np.ndarray, right: np.ndarray, pad_multiple: int) -> None:
-    """A network input pair as the graph contract wants it, or an InferenceError saying what is wrong."""
+def check_pair(left: np.ndarray, right: np.ndarray, pad_multiple: int, path: Path | None = None) -> None:
+    """A network input pair as the graph contract wants it and that fits in memory, or an InferenceError."""
     for name, x in (("left", left), ("right", right)):
         if x.dtype != np.float32 or x.ndim != 4 or x.shape[1] != 3:
             raise InferenceError(f"{name} must be float32 N x 3 x H x W, got {x.dtype} {x.shape}")
@@ -294,19 +306,53 @@ def check_pair(left: np.ndarray, right: np.ndarray, pad_multiple: int) -> None:
             raise InferenceError(f"{name} H and W must be multiples of {pad_multiple}, got {x.shape}")
     if left.shape != right.shape:
         raise InferenceError(f"left {left.shape} and right {right.shape} differ")
+    check_fits_in_memory(left.shape, path)
 
 
-def int_metadata(metadata: Mapping[str, str], key: str, path: Path) -> int:
-    """A positive integer from the graph's metadata, or a ModelError naming the file."""
+def available_memory() -> int | None:
+    """Bytes this process can still allocate: MemAvailable, capped by a cgroup v2 limit; None where unknown."""
+    values = []
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            values += [int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:")]
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+        if limit != "max":
+            values.append(int(limit) - int(Path("/sys/fs/cgroup/memory.current").read_text()))
+    except (OSError, ValueError):
+        pass
+    return min(values) if values else None
+
+
+def check_fits_in_memory(shape: tuple[int, ...], path: Path | None = None) -> None:
+    """An InferenceError, before onnxruntime or OpenVINO allocate, when an N x 3 x H x W input cannot fit."""
+    n, _, h, w = shape
+    need = n * h * w * NETWORK_BYTES_PER_PIXEL
+    free = available_memory()
+    if free is not None and need > free:
+        raise InferenceError(
+            f"a {w}x{h} network input needs about {need / 2**30:.1f} GiB, and {max(free, 0) / 2**30:.1f} GiB is "
+            "free; use a smaller scale (--scale) or smaller images", path,
+        )
+
+
+def int_metadata(metadata: Mapping[str, str], key: str, path: Path, maximum: int | None = None) -> int:
+    """A positive integer (at most ``maximum``) from the graph's metadata, or a ModelError naming the file."""
     raw = metadata.get(key)
     if raw is None:
         raise ModelError(f"metadata {key} is missing", path)
     try:
-        value = int(raw)
+        value = int(raw) if len(raw) <= 20 else None
     except ValueError:
-        raise ModelError(f"metadata {key} must be an integer, got {raw!r}", path) from None
+        value = None
+    if value is None:
+        raise ModelError(f"metadata {key} must be an integer, got {raw[:40]!r}", path) from None
     if value < 1:
         raise ModelError(f"metadata {key} must be positive, got {value}", path)
+    if maximum is not None and value > maximum:
+        raise ModelError(f"metadata {key} is {value}, more than any RRESM graph uses ({maximum})", path)
     return value
 
 
@@ -319,9 +365,8 @@ def check_metadata(metadata: Mapping[str, str], path: Path) -> None:
 
 
 def _check_file(path: Path) -> None:
-    if not path.is_file():
-        raise ModelError("model file not found", path)
-    size = path.stat().st_size
+    """A regular file of a plausible size: a directory, FIFO or /dev/zero is named as what it is."""
+    size = require_regular_file(path, ModelError, "model").st_size
     if size < _ONNX_MAGIC_MIN_BYTES:
         raise ModelError(f"model file is empty or truncated ({size} bytes)", path)
 
@@ -390,7 +435,10 @@ def verify_against_card(onnx_path: Path, card_path: Path) -> None:
             f"model card has no usable files.{onnx_path.name}.sha256 ({type(e).__name__}: {e})", card_path
         ) from None
     size = onnx_path.stat().st_size
-    if expected_bytes is not None and int(expected_bytes) != size:
+    if expected_bytes is not None and (isinstance(expected_bytes, bool) or not isinstance(expected_bytes, int)):
+        raise ModelError(f"model card's files.{onnx_path.name}.bytes must be an integer, got {expected_bytes!r:.40}",
+                         card_path)
+    if expected_bytes is not None and expected_bytes != size:
         raise ModelError(
             f"model is {size} bytes, its card says {expected_bytes}: incomplete or replaced file", onnx_path
         )

@@ -1,8 +1,8 @@
 """Writing one pair's results, named after the left image's stem.
 
-Every file is encoded in memory first and only then written (temp name + rename), so an encoding error leaves
-nothing behind and a crash never leaves a half file; if a write fails, the files already written for this pair
-are removed again.
+A pair's files are all or nothing: every file is encoded in memory, then written to hidden temporaries, and only
+then renamed into place together (``formats.write_all_or_nothing``). A failed re-run (disk full, a directory in the
+way of one output) or a SIGINT/SIGTERM leaves the previous outputs of that pair as they were and no temporaries.
 
 The uint16 PNGs (value x 256, 0 = unknown) hold 0..255.99 mm and 0..255.99 px; anything beyond is stored as
 unknown, so use the float TIFF where depths can be larger.
@@ -17,7 +17,7 @@ import numpy as np
 from .depth import depth_statistics
 from .errors import ImageError
 from .estimator import StereoResult
-from .formats import atomic_write, encode_uint16_png
+from .formats import check_output_folder, encode_uint16_png, write_all_or_nothing
 from .images import convert_color_order
 
 _BAR_WIDTH = 90  # colour bar + tick labels to the right of the depth image
@@ -113,18 +113,9 @@ def write_outputs(
     """Write one pair's files into ``out_dir`` (created if needed); returns the paths, in writing order."""
     out_dir = Path(out_dir)
     files = encode_outputs(result, stem, save_rectified=save_rectified, ply=ply)
+    check_output_folder(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    written: list[Path] = []
-    try:
-        for name, data in files.items():
-            path = out_dir / name
-            atomic_write(path, data)
-            written.append(path)
-    except BaseException:
-        for path in written:
-            path.unlink(missing_ok=True)
-        raise
-    return written
+    return write_all_or_nothing({out_dir / name: data for name, data in files.items()})
 
 
 def summary(result: StereoResult) -> dict:

@@ -73,19 +73,20 @@ def test_encode_ply_header_without_colors():
 
 
 def test_failed_write_leaves_nothing(result, tmp_path, monkeypatch):
-    from rresm_infer import writers
+    """The 3rd temporary fails (disk full): no output of the pair appears, no temporary stays."""
+    from rresm_infer import formats
 
     calls = []
-    real = writers.atomic_write
+    real = formats._write_temp
 
     def flaky(path, data):
         if len(calls) == 2:
-            raise OSError(28, "No space left on device", str(path))
+            raise formats.OutputError("cannot write output (No space left on device)", path)
         calls.append(path)
-        real(path, data)
+        return real(path, data)
 
-    monkeypatch.setattr(writers, "atomic_write", flaky)
-    with pytest.raises(OSError):
+    monkeypatch.setattr(formats, "_write_temp", flaky)
+    with pytest.raises(OSError, match="No space left on device"):
         write_outputs(result, tmp_path / "out", "x")
     assert len(calls) == 2 and list((tmp_path / "out").iterdir()) == []
 
