@@ -10,11 +10,11 @@ from __future__ import annotations
 import gc
 import json
 import os
-import resource
 import signal
 import struct
 import subprocess
 import sys
+import tempfile
 import time
 import zlib
 from pathlib import Path
@@ -58,11 +58,32 @@ def declared_png(width: int, height: int, idat: bytes) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + png_chunk(b"IHDR", header) + png_chunk(b"IDAT", idat) + png_chunk(b"IEND", b"")
 
 
-def cli(*args, timeout: float = 60, env: dict | None = None, script: str | None = None) -> subprocess.CompletedProcess:
-    """The real command; ``script`` runs instead of ``-m rresm_infer`` (to inject a fault), with the same argv."""
+def cli(*args, timeout: float = 60, script: str | None = None) -> subprocess.CompletedProcess:
+    """The real command; ``script`` runs instead of ``-m rresm_infer`` (to inject a fault), with the same argv.
+
+    The child is reaped with wait4, so ``peak_rss_mb`` on the result is that run's own peak, not the largest of all
+    the test session's children.
+    """
     head = [sys.executable, "-c", script] if script else [sys.executable, "-m", "rresm_infer"]
-    return subprocess.run([*head, *map(str, args)], capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, **(env or {})})
+    argv = [*head, *map(str, args)]
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(argv, stdout=out, stderr=err, text=True)
+        deadline = time.monotonic() + timeout
+        while True:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            if time.monotonic() > deadline:
+                proc.kill()
+                os.wait4(proc.pid, 0)
+                raise subprocess.TimeoutExpired(argv, timeout)
+            time.sleep(0.005)
+        proc.returncode = os.waitstatus_to_exitcode(status)  # reaped here, so Popen must not wait again
+        out.seek(0)
+        err.seek(0)
+        res = subprocess.CompletedProcess(argv, proc.returncode, out.read(), err.read())
+    res.peak_rss_mb = usage.ru_maxrss / 1024  # type: ignore[attr-defined]
+    return res
 
 
 def one_line_error(res: subprocess.CompletedProcess, named: str | Path, fragment: str, status: int = 2) -> str:
@@ -80,8 +101,7 @@ def timed_error(*args, named: str | Path, fragment: str, **kwargs) -> str:
     elapsed = time.monotonic() - t0
     line = one_line_error(res, named, fragment)
     assert elapsed < FAST_S, f"{elapsed:.1f} s"
-    child_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    assert child_mb < MAX_CHILD_RSS_MB, f"a run took {child_mb:.0f} MB"
+    assert res.peak_rss_mb < MAX_CHILD_RSS_MB, f"the run took {res.peak_rss_mb:.0f} MB"
     return line
 
 
