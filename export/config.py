@@ -28,6 +28,9 @@ class RRESMConfig:
     use_hfdo: bool = True
     hfdo_channels: int = 32
     omega: float = 0.3
+    # Photometric refinement (beyond the paper, export/photometric.py): fixed, eval mode only; radius 0 turns it off
+    refine_radius: int = 4
+    refine_window: int = 11
     # Graph contract
     pad_multiple: int = 32
 

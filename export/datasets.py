@@ -511,7 +511,13 @@ def _make_source(kind: str, argument: str, crop: tuple[int, int] | None, seed: i
     if kind in ("synthetic", "synthetic-val"):
         size = crop or DEFAULT_SYNTHETIC_SIZE
         offset = VALIDATION_SEED_OFFSET if kind == "synthetic-val" else 0
-        return SyntheticStereoDataset(int(argument), seed + offset, *size)
+        count, at, focal = argument.partition("@")
+        if not at:
+            return SyntheticStereoDataset(int(count), seed + offset, *size)
+        lo, dash, hi = focal.partition("-")
+        if not dash or not 0 < float(lo) <= float(hi):
+            raise ValueError(f"synthetic focal range {focal!r} is not LO-HI px with 0 < LO <= HI")
+        return SyntheticStereoDataset(int(count), seed + offset, *size, focal_range=(float(lo), float(hi)))
     factories: dict[str, Callable[[str], StereoDataset]] = {
         "folder": FolderStereoDataset, "servct": SERVCTDataset, "scared": SCAREDKeyframeDataset,
         "scared-video": SCAREDVideoDataset,
@@ -526,8 +532,9 @@ def build_dataset(spec: str, crop: tuple[int, int] | None = None, seed: int = 0,
                   train: bool = True) -> Dataset:
     """The dataset a spec describes: comma-separated ``kind:argument`` parts, concatenated.
 
-    Kinds: ``synthetic:N`` (N rendered pairs of the crop size, default 256x512), ``synthetic-val:N`` (the same
-    from held-out seeds), ``folder:PATH``, ``servct:PATH``, ``scared:PATH``, ``scared-video:PATH``. A part may end
+    Kinds: ``synthetic:N`` (N rendered pairs of the crop size, default 256x512; ``synthetic:N@LO-HI`` draws the
+    focal length log-uniformly from LO..HI px instead of 517.5..1035, e.g. ``@130-1035`` for disparities from
+    ~3 px), ``synthetic-val:N`` (the same from held-out seeds), ``folder:PATH``, ``servct:PATH``, ``scared:PATH``, ``scared-video:PATH``. A part may end
     in ``*K`` to repeat it K times, e.g. ``servct:/data/serv-ct*20`` to weigh a small real set up against a large
     synthetic one. With ``train`` each item is augmented (random ``crop``, flips, photometric), new every epoch;
     otherwise it is only centre-cropped to ``crop`` (if given). Paths must not contain commas.

@@ -18,6 +18,7 @@ import argparse
 import json
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import onnx
@@ -29,6 +30,10 @@ from .rresm import RRESM
 from .train import build_model, file_sha256, load_checkpoint
 
 OPSET = 17
+# The network's own rounding differences stay under 1e-4 px. The photometric refinement's soft-argmin is steep where
+# a pixel's matching cost is nearly flat and can multiply them by 10-100 on a few pixels, so parity bounds 99 % of
+# the pixels at 1e-3 px and every pixel at 0.05 px.
+PARITY_P99_PX, PARITY_MAX_PX = 1e-3, 0.05
 FORBIDDEN_OPS = {"Loop", "Scan", "If"}
 INPUT_NAMES, OUTPUT_NAME = ("left", "right"), "disparity"
 
@@ -100,8 +105,18 @@ def initializer_bytes(graph: onnx.ModelProto) -> int:
     return sum(onnx.numpy_helper.to_array(t).nbytes for t in graph.graph.initializer)
 
 
-def parity(model: RRESM, onnx_path: str | Path, pairs: list[tuple[np.ndarray, np.ndarray]]) -> list[float]:
-    """max |torch - onnxruntime| disparity (px) for each pair of [N, 3, H, W] float32 arrays."""
+class Parity(NamedTuple):
+    """|torch - onnxruntime| disparity (px) over one pair's pixels."""
+
+    max: float
+    p99: float  # 99th percentile
+
+    def ok(self) -> bool:
+        return self.p99 <= PARITY_P99_PX and self.max <= PARITY_MAX_PX
+
+
+def parity(model: RRESM, onnx_path: str | Path, pairs: list[tuple[np.ndarray, np.ndarray]]) -> list[Parity]:
+    """|torch - onnxruntime| disparity for each pair of [N, 3, H, W] float32 arrays."""
     import onnxruntime as ort
 
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
@@ -111,7 +126,8 @@ def parity(model: RRESM, onnx_path: str | Path, pairs: list[tuple[np.ndarray, np
         with torch.no_grad():
             ref = model(torch.from_numpy(left), torch.from_numpy(right)).numpy()
         got = session.run([OUTPUT_NAME], {"left": left, "right": right})[0]
-        out.append(float(np.abs(ref - got).max()))
+        diff = np.abs(ref - got)
+        out.append(Parity(float(diff.max()), float(np.percentile(diff, 99))))
     return out
 
 
@@ -180,9 +196,10 @@ def main(argv: list[str] | None = None) -> None:
         else:
             print(f"{args.real}: absent, real-pair parity skipped")
         diffs = parity(model, args.out, pairs)
-        print("max |disparity difference| px:", ", ".join(f"{n}: {d:.2e}" for n, d in zip(names, diffs)))
-        if max(diffs) > 1e-3:
-            raise SystemExit(f"{args.out}: parity {max(diffs):.2e} px exceeds 1e-3 px")
+        print("|disparity difference| px, max / 99th percentile:",
+              ", ".join(f"{n}: {d.max:.2e} / {d.p99:.2e}" for n, d in zip(names, diffs)))
+        if not all(d.ok() for d in diffs):
+            raise SystemExit(f"{args.out}: parity above {PARITY_MAX_PX:g} px max or {PARITY_P99_PX:g} px on 99 % of pixels")
 
 
 if __name__ == "__main__":

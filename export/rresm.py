@@ -1,4 +1,5 @@
-"""RRESM: the model file only wires the stages together (feature -> cost volume -> aggregation -> regression -> HFDO)."""
+"""RRESM: the model file only wires the stages together (feature -> cost volume -> aggregation -> regression -> HFDO
+-> photometric refinement)."""
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -11,6 +12,7 @@ from .config import RRESMConfig
 from .cost_volume import build_gwc_volume
 from .feature import FeatureNet
 from .hfdo import HFDO
+from .photometric import PhotometricRefinement
 from .regression import DisparityHead
 
 
@@ -38,6 +40,8 @@ class RRESM(nn.Module):
         self.head0 = DisparityHead(config.cost_channels, config.max_disparity, config.regression)
         self.head1 = DisparityHead(config.cost_channels, config.max_disparity, config.regression)
         self.hfdo = HFDO(self.feature.context_channels, config.hfdo_channels, config.omega) if config.use_hfdo else None
+        self.refine = (PhotometricRefinement(config.refine_radius, config.refine_window)
+                       if config.refine_radius > 0 else None)
         if config.freeze_encoder:
             self.feature.encoder.requires_grad_(False)
 
@@ -54,7 +58,7 @@ class RRESM(nn.Module):
         else:
             refined = centred1 + offset1
         if not self.training:
-            return refined
+            return refined if self.refine is None else self.refine(left, right, refined)
         return Predictions(self.head0(cost0, size), centred1 + offset1, refined)
 
     def train(self, mode: bool = True) -> "RRESM":

@@ -35,9 +35,10 @@ from .baseline import SGBMConfig, sgbm_disparity
 from .cli import PROVIDERS, OneLineErrors, check_alpha
 from .depth import depth_from_disparity, valid_disparity
 from .errors import ImageError, InferenceError, RRESMError
-from .formats import atomic_write, list_folder_pairs, read_disparity, read_uint16_png
+from .formats import DISPARITY_SUFFIXES, IMAGE_SUFFIXES, atomic_write, list_folder_pairs, read_disparity, read_uint16_png
 from .images import load_image
-from .metrics import DEFAULT_MAX_DISPARITY, DisparityMetrics, depth_coverage, depth_mae, disparity_report, scared_mae
+from .metrics import (DEFAULT_MAX_DISPARITY, DisparityMetrics, band_epe, boundary_mask, depth_coverage, depth_mae,
+                      disparity_metrics, disparity_report, scared_mae)
 
 if TYPE_CHECKING:
     from .estimator import DepthEstimator
@@ -52,6 +53,9 @@ MaskKind = Literal["occlusion", "nonoccluded"]  # which pixels the mask file mar
 MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff")
 METRIC_NAMES = tuple(f.name for f in fields(DisparityMetrics))
 MIDDLEBURY_FILES = ("im0.png", "im1.png", "disp0GT.pfm")
+# Single-pair folders named by their files' stems (any image or disparity suffix): Middlebury 2003 as the Pandora
+# tests ship it (left.tif right.tif disp_left.tif, 0 unknown) and a KITTI frame (gt_disparity.png: px x 256).
+NAMED_PAIR_STEMS = (("left", "right", "disp_left"), ("stereo_left", "stereo_right", "gt_disparity"))
 SCARED_LEFT, SCARED_RIGHT, SCARED_CALIBRATION = "Left_Image.png", "Right_Image.png", "endoscope_calibration.yaml"
 # The release's 3-D image first; a uint16 PNG of Z x 256 (0 = unknown) is what the SCARED toolkit writes from it.
 SCARED_GT = ("left_depth_map.tiff", "left_depth_map.png")
@@ -92,6 +96,26 @@ def _middlebury_pair(scene: Path) -> PairFiles:
     )
 
 
+def _only_file(folder: Path, stem: str, suffixes: tuple[str, ...]) -> Path | None:
+    found = [p for p in folder.glob(f"{stem}.*") if p.suffix.lower() in suffixes and p.is_file()]
+    return found[0] if len(found) == 1 else None
+
+
+def _named_pair(folder: Path) -> PairFiles | None:
+    """The pair of a folder in one of the NAMED_PAIR_STEMS layouts, or None."""
+    for left, right, disparity in NAMED_PAIR_STEMS:
+        files = (_only_file(folder, left, IMAGE_SUFFIXES), _only_file(folder, right, IMAGE_SUFFIXES),
+                 _only_file(folder, disparity, DISPARITY_SUFFIXES))
+        if all(files):
+            return PairFiles(folder.name, *files)
+    return None
+
+
+def _scene_pair(folder: Path) -> PairFiles | None:
+    """A Middlebury scene or a named single-pair folder, or None."""
+    return _middlebury_pair(folder) if _is_middlebury_scene(folder) else _named_pair(folder)
+
+
 def _plain_pairs(root: Path) -> list[PairFiles]:
     masks = {p.stem: p for p in sorted((root / "occlusion").glob("*")) if p.suffix.lower() in MASK_SUFFIXES}
     return [
@@ -107,16 +131,18 @@ def find_pairs(data: Path) -> list[PairFiles]:
         raise ImageError("not a folder" if data.exists() else "no such folder", data)
     if (data / "left").is_dir():
         return _plain_pairs(data)
-    if _is_middlebury_scene(data):
-        return [_middlebury_pair(data)]
-    scenes = [d for d in sorted(data.iterdir()) if d.is_dir() and _is_middlebury_scene(d)]
+    own = _scene_pair(data)
+    if own is not None:
+        return [own]
+    scenes = [pair for d in sorted(data.iterdir()) if d.is_dir() and (pair := _scene_pair(d)) is not None]
     if not scenes:
         raise ImageError(
             "not an evaluation set: expected left/ right/ disparity/, a Middlebury scene (im0.png im1.png "
-            f"disp0GT.pfm) or SCARED keyframes ({SCARED_LEFT} {SCARED_RIGHT} {SCARED_CALIBRATION} {SCARED_GT[0]})",
+            "disp0GT.pfm), a pair folder (left right disp_left, or stereo_left stereo_right gt_disparity) or SCARED "
+            f"keyframes ({SCARED_LEFT} {SCARED_RIGHT} {SCARED_CALIBRATION} {SCARED_GT[0]})",
             data,
         )
-    return [_middlebury_pair(s) for s in scenes]
+    return scenes
 
 
 def load_sample(files: PairFiles) -> StereoSample:
@@ -139,6 +165,25 @@ def load_sample(files: PairFiles) -> StereoSample:
         if shape != (height, width):
             raise ImageError(f"size {shape[1]}x{shape[0]} differs from the left image's {width}x{height}", path)
     return StereoSample(files.name, left, right, gt, nonoccluded)
+
+
+def scaled_sample(sample: StereoSample, scale: float) -> StereoSample:
+    """The pair as an endoscope ``scale`` times its resolution would see it: images resized (area averaging when
+    shrinking), GT disparity sampled at the nearest pixel and multiplied by ``scale``, so it is scored in the pixels
+    of the image the matcher was given."""
+    if scale == 1.0:
+        return sample
+    h, w = sample.gt.shape
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    interpolation = cv2.INTER_AREA if scale < 1.0 else cv2.INTER_CUBIC
+    left, right = (cv2.resize(im, size, interpolation=interpolation) for im in (sample.left, sample.right))
+    known = np.where(np.isfinite(sample.gt), sample.gt, 0.0).astype(np.float32)
+    gt = cv2.resize(known, size, interpolation=cv2.INTER_NEAREST) * np.float32(scale)
+    gt[gt <= 0] = np.nan
+    nonoccluded = None
+    if sample.nonoccluded is not None:
+        nonoccluded = cv2.resize(sample.nonoccluded.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+    return StereoSample(sample.name, left, right, gt, nonoccluded)
 
 
 def _metrics_row(report: Mapping[str, DisparityMetrics]) -> dict[str, float | int]:
@@ -165,35 +210,49 @@ def evaluate_pairs(
     samples: Iterable[StereoSample],
     predictors: Mapping[str, Predictor],
     max_disparity: float = DEFAULT_MAX_DISPARITY,
+    scales: Sequence[float] = (1.0,),
 ) -> list[Row]:
-    """Run every predictor on every sample and score it: one row per (pair, method), in that order.
+    """Run every predictor on every sample at every input scale and score it: one row per (pair, scale, method),
+    in that order.
 
-    Each row holds ``pair``, ``method``, ``seconds`` (the predictor's wall time) and the metrics of
-    :func:`rresm_infer.metrics.disparity_report` over all GT pixels and, as ``noc_*``, over non-occluded ones.
+    Each row holds ``pair``, ``method``, ``scale``, ``seconds`` (the predictor's wall time), the metrics of
+    :func:`rresm_infer.metrics.disparity_report` over all GT pixels and, as ``noc_*``, over non-occluded ones, the
+    EPE per GT disparity band (``epe_d0_8`` ... ``epe_d64_``, :func:`rresm_infer.metrics.band_epe`) and ``epe_edge``,
+    the EPE within 2 px of a GT disparity jump (:func:`rresm_infer.metrics.boundary_mask`).
     """
     rows: list[Row] = []
-    for sample in samples:
-        for method, predict in predictors.items():
-            disparity, seconds = _timed(method, predict, sample.left, sample.right, sample.gt.shape,
-                                        f"pair {sample.name}")
-            report = disparity_report(disparity, sample.gt, sample.nonoccluded, max_disparity)
-            rows.append({"pair": sample.name, "method": method, "seconds": seconds,
-                         **_metrics_row(report)})
+    for full in samples:
+        for scale in scales:
+            sample = scaled_sample(full, scale)
+            edges = boundary_mask(sample.gt)
+            for method, predict in predictors.items():
+                disparity, seconds = _timed(method, predict, sample.left, sample.right, sample.gt.shape,
+                                            f"pair {sample.name}")
+                report = disparity_report(disparity, sample.gt, sample.nonoccluded, max_disparity)
+                rows.append({"pair": sample.name, "method": method, "scale": scale, "seconds": seconds,
+                             **_metrics_row(report), **band_epe(disparity, sample.gt, max_disparity=max_disparity),
+                             "epe_edge": disparity_metrics(disparity, sample.gt, edges, max_disparity).epe})
     return rows
 
 
+def method_label(row: Row) -> str:
+    """``model`` for a row at input scale 1, ``model@0.5`` at scale 0.5: the key of the row's summary entry."""
+    scale = float(row.get("scale", 1.0))
+    return str(row["method"]) if scale == 1.0 else f"{row['method']}@{scale:g}"
+
+
 def summarize(rows: Sequence[Row]) -> dict[str, dict[str, float | int]]:
-    """Per method: ``pairs`` (row count) and the mean over its rows of every numeric column, NaN entries left out
+    """Per method and input scale (:func:`method_label`): ``pairs`` (row count) and the mean over its rows of every numeric column, NaN entries left out
     (e.g. ``noc_*`` of pairs without a mask); NaN when no row has a value."""
     summary: dict[str, dict[str, float | int]] = {}
-    for method in dict.fromkeys(str(r["method"]) for r in rows):
-        mine = [r for r in rows if r["method"] == method]
+    for label in dict.fromkeys(method_label(r) for r in rows):
+        mine = [r for r in rows if method_label(r) == label]
         means: dict[str, float | int] = {"pairs": len(mine)}
         for key in (k for k in mine[0] if k not in ("pair", "method")):
             values = np.array([float(r[key]) for r in mine])
             finite = values[np.isfinite(values)]
             means[key] = float(finite.mean()) if finite.size else math.nan
-        summary[method] = means
+        summary[label] = means
     return summary
 
 
@@ -218,6 +277,8 @@ def _json_safe(value: object) -> object:
 
 DISPARITY_COLUMNS = (("EPE", "epe"), ("bad3", "bad3"), ("D1", "d1"), ("cov%", "coverage"), ("nocEPE", "noc_epe"),
                      ("nocBad3", "noc_bad3"), ("nocEPEv", "noc_epe_valid"), ("ms", "seconds"))
+BAND_COLUMNS = (("EPE<8", "epe_d0_8"), ("8-16", "epe_d8_16"), ("16-32", "epe_d16_32"), ("32-64", "epe_d32_64"),
+                ("64+", "epe_d64_"), ("edge", "epe_edge"))
 DEPTH_COLUMNS = (("MAE mm", "depth_mae_mm"), ("scored", "scored"), ("cov%", "coverage"), ("GT%", "gt_coverage"),
                  ("ms", "seconds"))
 
@@ -435,7 +496,7 @@ class _EvalCommand(OneLineErrors):
 
 
 @click.command(cls=_EvalCommand, context_settings={"help_option_names": ["-h", "--help"]})
-@click.argument("data", type=click.Path(path_type=Path))
+@click.argument("data", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--model", "model", required=True, type=click.Path(path_type=Path), help="RRESM ONNX model.")
 @click.option("--max-disparity", default=DEFAULT_MAX_DISPARITY, show_default=True,
               type=click.FloatRange(min=0, min_open=True),
@@ -447,33 +508,42 @@ class _EvalCommand(OneLineErrors):
               help="stereoRectify alpha for SCARED keyframes (-1, or 0..1), as rresm-infer takes it.")
 @click.option("--provider", type=click.Choice(PROVIDERS), default="auto", show_default=True,
               help="onnxruntime execution provider.")
+@click.option("--scale", "scales", type=click.FloatRange(min=0.05, max=4.0), multiple=True, default=(1.0,),
+              show_default=True, help="Input scale of disparity sets, repeatable (--scale 1 --scale 0.5): each pair "
+              "resized before matching and scored in the resized pixels; summary keys model@0.5 and so on.")
 # The option's first spelling; kept so that old scripts run, hidden so that one name is documented.
 @click.option("--providers", "providers_alias", type=click.Choice(PROVIDERS), default=None, hidden=True)
-def main(data: Path, model: Path, max_disparity: float, limit: int | None, out: Path, alpha: float, provider: str,
-         providers_alias: str | None) -> None:
+def main(data: tuple[Path, ...], model: Path, max_disparity: float, limit: int | None, out: Path, alpha: float,
+         provider: str, scales: tuple[float, ...], providers_alias: str | None) -> None:
     """Evaluate the RRESM model and StereoSGBM (holes filled, and raw) on DATA, in the same run.
 
-    DATA: rectified pairs with GT disparity (left/ right/ disparity/ [occlusion/, 255 = occluded], or Middlebury
+    DATA (one or more folders; several: disparity sets only): rectified pairs with GT disparity (left/ right/
+    disparity/ [occlusion/, 255 = occluded], a pair folder (left right disp_left, or stereo_left stereo_right
+    gt_disparity: KITTI's px x 256 PNG), or Middlebury
     scene folder(s): im0.png im1.png disp0GT.pfm [mask0nocc.png]), scored in px; or SCARED keyframes (a keyframe
     folder, or one holding dataset_N/keyframe_M/: Left_Image.png Right_Image.png endoscope_calibration.yaml
     left_depth_map.tiff or .png), rectified, matched and scored as depth in mm on the original left grid. Writes
     OUT/per_pair.csv and OUT/summary.json; exit status 2 on bad input."""
     provider = providers_alias or provider
     sgbm_config = SGBMConfig()
-    keyframes = find_keyframes(data)[:limit]  # bad data fails here or in select_pairs, before the model loads
+    # Bad data fails here or in select_pairs, before the model loads. Several DATA folders: disparity sets only.
+    keyframes = find_keyframes(data[0])[:limit] if len(data) == 1 else []
     if keyframes:
         samples = (load_keyframe(k) for k in tqdm(keyframes, desc="keyframes", unit="keyframe", disable=None))
         rows = evaluate_keyframes(samples, keyframe_predictors(model, provider, alpha, sgbm_config))
         summary, columns = summarize_keyframes(rows), DEPTH_COLUMNS
         settings: dict[str, object] = {"kind": "scared", "alpha": alpha}
     else:
-        pairs = select_pairs(data, limit)
+        pairs = [p for folder in data for p in select_pairs(folder)][:limit]
         predictors = {"model": model_predictor(model, provider), **sgbm_predictors(sgbm_config)}
         samples_d = (load_sample(p) for p in tqdm(pairs, desc="pairs", unit="pair", disable=None))
-        rows = evaluate_pairs(samples_d, predictors, max_disparity)
+        rows = evaluate_pairs(samples_d, predictors, max_disparity, scales)
         summary, columns = summarize(rows), DISPARITY_COLUMNS
-        settings = {"kind": "disparity", "max_disparity": max_disparity}
-    write_results(out, rows, {"data": str(data), "model": str(model), **settings, "sgbm": asdict(sgbm_config),
+        settings = {"kind": "disparity", "max_disparity": max_disparity, "scales": list(scales)}
+    write_results(out, rows, {"data": [str(d) for d in data], "model": str(model), **settings, "sgbm": asdict(sgbm_config),
                               "methods": summary})
     click.echo(format_table(summary, columns))
+    if columns is DISPARITY_COLUMNS:
+        click.echo("EPE by GT disparity band (px) and within 2 px of a GT disparity jump:")
+        click.echo(format_table(summary, BAND_COLUMNS))
     click.echo(f"results in {out}")

@@ -27,6 +27,10 @@ MIN_GT_COVERAGE = 0.10  # SCARED frames whose GT covers less than this fraction 
 BAD_THRESHOLDS_PX = (1.0, 2.0, 3.0)
 D1_ABS_PX = 3.0
 D1_REL = 0.05
+# GT disparity bands (px) of band_epe, and the boundary band of boundary_mask.
+DISPARITY_BANDS_PX = (0.0, 8.0, 16.0, 32.0, 64.0, math.inf)
+EDGE_JUMP_PX = 1.0
+EDGE_RADIUS_PX = 2
 
 
 @dataclass(frozen=True)
@@ -111,6 +115,45 @@ def disparity_metrics(
         bad3=bad3,
         d1=percent((err > D1_ABS_PX) & (err > D1_REL * d_gt)),
     )
+
+
+def band_epe(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    bands: tuple[float, ...] = DISPARITY_BANDS_PX,
+    max_disparity: float = DEFAULT_MAX_DISPARITY,
+) -> dict[str, float]:
+    """EPE over the GT pixels whose disparity falls in each band ``[bands[i], bands[i + 1])`` (px), with the same
+    conventions as :func:`disparity_metrics`: keys ``epe_d<lo>_<hi>`` (``epe_d64_`` for an open end), NaN where a
+    band holds no GT pixel. Where the error lives by disparity: small disparities are far tissue, or a small image."""
+    out = {}
+    for lo, hi in zip(bands[:-1], bands[1:]):
+        with np.errstate(invalid="ignore"):
+            in_band = (np.asarray(gt) >= lo) & (np.asarray(gt) < hi)
+        out[f"epe_d{lo:g}_{'' if math.isinf(hi) else f'{hi:g}'}"] = disparity_metrics(pred, gt, in_band, max_disparity).epe
+    return out
+
+
+def boundary_mask(gt: np.ndarray, jump_px: float = EDGE_JUMP_PX, radius: int = EDGE_RADIUS_PX) -> np.ndarray:
+    """Pixels within ``radius`` px (Chebyshev) of a GT disparity jump of more than ``jump_px`` between two known
+    4-neighbours: the band where a windowed matcher fattens foreground edges and where fuzzy tissue boundaries sit."""
+    gt = np.asarray(gt, dtype=np.float64)
+    known = np.isfinite(gt) & (gt > 0)
+    edge = np.zeros(gt.shape, dtype=bool)
+    with np.errstate(invalid="ignore"):
+        dx = known[:, 1:] & known[:, :-1] & (np.abs(np.diff(gt, axis=1)) > jump_px)
+        dy = known[1:] & known[:-1] & (np.abs(np.diff(gt, axis=0)) > jump_px)
+    edge[:, 1:] |= dx
+    edge[:, :-1] |= dx
+    edge[1:] |= dy
+    edge[:-1] |= dy
+    grown = edge.copy()
+    h, w = gt.shape
+    for oy in range(-radius, radius + 1):
+        for ox in range(-radius, radius + 1):
+            src = edge[max(0, -oy):h - max(0, oy), max(0, -ox):w - max(0, ox)]
+            grown[max(0, oy):h - max(0, -oy), max(0, ox):w - max(0, -ox)] |= src
+    return grown
 
 
 def disparity_report(

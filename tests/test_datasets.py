@@ -316,3 +316,11 @@ def test_build_dataset_mixes_sources(tmp_path):
         build_dataset("middlebury:/x")
     with pytest.raises(ValueError, match="kind:argument"):
         build_dataset("synthetic")
+
+
+def test_synthetic_spec_with_a_focal_range():
+    wide = build_dataset("synthetic:4@130-260", crop=(32, 48), seed=1, train=False)
+    focals = [wide.source.scene(i)[1] for i in range(4)]
+    assert all(130 <= f <= 260 for f in focals)
+    with pytest.raises(ValueError, match="focal range"):
+        build_dataset("synthetic:4@300-200", crop=(32, 48))

@@ -24,8 +24,10 @@ from rresm_infer.evaluate import (
     load_keyframe,
     load_sample,
     main,
+    method_label,
     read_gt_depth,
     rows_to_csv,
+    scaled_sample,
     select_pairs,
     sgbm_predictors,
     summarize,
@@ -414,3 +416,65 @@ def test_cli_on_the_real_scared_keyframe(tmp_path, constant_model, caplog):
     assert methods["model"]["depth_mae_mm"] == pytest.approx(expected, rel=0.05)
     assert all(math.isfinite(methods[m]["depth_mae_mm"]) for m in ("sgbm_filled", "sgbm_raw"))
     assert "the calibration does not fit these images" in caplog.text
+
+
+def test_scaled_sample_halves_the_images_and_the_disparities():
+    s = sample(0)
+    half = scaled_sample(s, 0.5)
+    assert half.left.shape == (24, 80, 3) and half.right.shape == (24, 80, 3) and half.gt.shape == (24, 80)
+    np.testing.assert_array_equal(half.gt, SHIFT / 2)
+    assert half.nonoccluded.shape == (24, 80) and not half.nonoccluded[:, :SHIFT // 2].any()
+    np.testing.assert_allclose(half.left.astype(float).mean(), s.left.astype(float).mean(), atol=1.0)
+    assert scaled_sample(s, 1.0) is s
+
+
+def test_scaled_gt_keeps_unknown_pixels_unknown():
+    s = sample(0)
+    gt = s.gt.copy()
+    gt[:, :40] = np.inf  # Middlebury's unknown
+    half = scaled_sample(StereoSample("x", s.left, s.right, gt), 0.5)
+    assert np.isnan(half.gt[:, :20]).all() and (half.gt[:, 20:] == SHIFT / 2).all()
+
+
+def test_rows_per_scale_and_their_labels():
+    rows = evaluate_pairs([sample(0)], {"truth": lambda l, r: np.full(l.shape[:2], SHIFT * l.shape[1] / 160.0)},
+                          scales=(1.0, 0.5))
+    assert [(r["method"], r["scale"]) for r in rows] == [("truth", 1.0), ("truth", 0.5)]
+    assert [method_label(r) for r in rows] == ["truth", "truth@0.5"]
+    assert all(r["epe"] == 0.0 and r["epe_d8_16"] == 0.0 for r in rows[:1])
+    assert rows[1]["epe_d0_8"] == 0.0 and math.isnan(rows[1]["epe_d8_16"])
+    assert set(summarize(rows)) == {"truth", "truth@0.5"}
+
+
+def write_named_pair(folder: Path, stems: tuple[str, str, str], disparity_suffix: str) -> Path:
+    folder.mkdir(parents=True)
+    left, right, disp = shifted_pair(1)
+    cv2.imwrite(str(folder / f"{stems[0]}.png"), left)
+    cv2.imwrite(str(folder / f"{stems[1]}.png"), right)
+    if disparity_suffix == ".png":
+        write_uint16_png(folder / f"{stems[2]}.png", disp)
+    else:
+        cv2.imwrite(str(folder / f"{stems[2]}{disparity_suffix}"), disp)
+    return folder
+
+
+def test_named_pair_folders_cones_and_kitti(tmp_path):
+    cones = write_named_pair(tmp_path / "cones", ("left", "right", "disp_left"), ".tif")
+    kitti = write_named_pair(tmp_path / "kitti", ("stereo_left", "stereo_right", "gt_disparity"), ".png")
+    for folder in (cones, kitti):
+        (pair,) = find_pairs(folder)
+        np.testing.assert_array_equal(load_sample(pair).gt, SHIFT)
+    assert [p.name for p in find_pairs(tmp_path)] == ["cones", "kitti"]
+
+
+def test_cli_several_folders_and_scales(tmp_path, constant_model):
+    cones = write_named_pair(tmp_path / "cones", ("left", "right", "disp_left"), ".tif")
+    scene = write_middlebury_scene(tmp_path / "scene")
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, [str(cones), str(scene), "--model", str(constant_model), "--out", str(out),
+                                       "--scale", "1", "--scale", "0.5", "--provider", "cpu"])
+    assert result.exit_code == 0, result.output
+    methods = json.loads((out / "summary.json").read_text())["methods"]
+    assert methods["model"]["pairs"] == 2 and methods["model"]["epe"] == 0.0  # the toy model answers 10 px
+    assert methods["model@0.5"]["epe"] == pytest.approx(SHIFT / 2)  # ... also at half size, where the truth is 5
+    assert "EPE<8" in result.output and "model@0.5" in result.output

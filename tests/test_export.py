@@ -30,7 +30,7 @@ def test_parity_at_two_sizes(exported):
     model, path, _, _ = exported
     rng = np.random.default_rng(0)
     pairs = [tuple(rng.random((1, 3, h, w), dtype=np.float32) for _ in range(2)) for h, w in ((96, 160), (128, 224))]
-    assert max(parity(model, path, pairs)) <= 1e-3
+    assert all(d.ok() for d in parity(model, path, pairs))
 
 
 def test_parity_on_a_real_pair(exported, shared_data):
@@ -38,13 +38,13 @@ def test_parity_on_a_real_pair(exported, shared_data):
     model, path, _, _ = exported
     left, right = real_pair(shared_data / "middlebury2014_motorcycle_Q", model.config.pad_multiple)
     assert left.shape == (1, 3, 512, 768) and 0.0 <= left.min() and left.max() <= 1.0
-    assert max(parity(model, path, [(left, right)])) <= 1e-3
+    assert all(d.ok() for d in parity(model, path, [(left, right)]))
 
 
 def test_batch_dimension_is_dynamic(exported):
     model, path, _, _ = exported
     rng = np.random.default_rng(1)
-    assert parity(model, path, [tuple(rng.random((2, 3, 64, 192), dtype=np.float32) for _ in range(2))])[0] <= 1e-3
+    assert parity(model, path, [tuple(rng.random((2, 3, 64, 192), dtype=np.float32) for _ in range(2))])[0].ok()
 
 
 def test_operators_and_contract(exported):
@@ -99,7 +99,7 @@ def test_plain_export_keeps_the_traced_graph(exported, tmp_path):
     assert "graph_rewrites" not in {e.key for e in plain.metadata_props}
     rng = np.random.default_rng(1)
     pair = tuple(rng.random((1, 3, 96, 160), dtype=np.float32) for _ in range(2))
-    assert max(parity(model, tmp_path / "plain.onnx", [pair])) <= 1e-3
+    assert parity(model, tmp_path / "plain.onnx", [pair])[0].ok()
 
 
 def test_model_card_is_what_the_runtime_verifies(exported, tmp_path):

@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 
 from rresm_infer.metrics import (
+    band_epe,
+    boundary_mask,
     depth_coverage,
     depth_mae,
     disparity_metrics,
@@ -128,3 +130,39 @@ def test_depth_coverage_counts_gt_pixels_with_a_depth():
     pred = np.array([[30.0, NAN, -1.0, np.inf], [5.0, 5.0, 5.0, 5.0]])
     assert depth_coverage(pred, gt) == pytest.approx(0.25)
     assert math.isnan(depth_coverage(pred, np.full((2, 4), NAN)))
+
+
+def test_band_epe_is_the_mean_error_of_each_band_by_a_pixel_loop():
+    rng = np.random.default_rng(3)
+    gt = rng.uniform(1, 120, (30, 40))
+    gt[rng.random(gt.shape) < 0.1] = NAN
+    pred = gt + rng.normal(0, 2, gt.shape)
+    pred[rng.random(gt.shape) < 0.05] = NAN  # missing (as is <= 0): counts as disparity 0
+    got = band_epe(pred, gt)
+    bands = [(0, 8), (8, 16), (16, 32), (32, 64), (64, math.inf)]
+    for (lo, hi), key in zip(bands, ["epe_d0_8", "epe_d8_16", "epe_d16_32", "epe_d32_64", "epe_d64_"]):
+        errors = [abs((p if np.isfinite(p) and p > 0 else 0.0) - g) for p, g in zip(pred.ravel(), gt.ravel())
+                  if np.isfinite(g) and lo <= g < hi and g < 192]
+        assert got[key] == pytest.approx(sum(errors) / len(errors), rel=1e-12)
+
+
+def test_band_without_pixels_is_nan():
+    gt = np.full((4, 5), 20.0)
+    assert math.isnan(band_epe(gt, gt)["epe_d0_8"]) and band_epe(gt, gt)["epe_d16_32"] == 0.0
+
+
+def test_boundary_mask_by_a_pixel_loop():
+    rng = np.random.default_rng(4)
+    gt = np.where(rng.random((12, 15)) < 0.3, 30.0, 10.0) + rng.uniform(0, 0.5, (12, 15))
+    gt[2, 3] = NAN
+    want = np.zeros(gt.shape, bool)
+    jumps = []
+    for y in range(12):
+        for x in range(15):
+            for ny, nx in ((y, x + 1), (y + 1, x)):
+                if ny < 12 and nx < 15 and np.isfinite(gt[y, x]) and np.isfinite(gt[ny, nx]) and abs(gt[y, x] - gt[ny, nx]) > 1:
+                    jumps += [(y, x), (ny, nx)]
+    for y, x in jumps:
+        want[max(0, y - 2):y + 3, max(0, x - 2):x + 3] = True
+    np.testing.assert_array_equal(boundary_mask(gt), want)
+    assert not boundary_mask(np.full((6, 6), 5.0)).any()
