@@ -4,9 +4,10 @@
 
 The graph's contract, which the runtime relies on:
   inputs  ``left``, ``right``: float32 [N, 3, H, W], RGB in [0, 1]; N, H, W dynamic, H and W multiples of pad_multiple
-  output  ``disparity``: float32 [N, 1, H, W], pixels, left view, at input resolution
+  outputs ``disparity``: float32 [N, 1, H, W], pixels, left view, at input resolution;
+          ``confidence``: float32 [N, 1, H, W] in [0, 1], the same grid (export/regression.py's DisparityHead.confidence)
   ``metadata_props``: model_name, model_version, config, config_json, max_disparity, pad_multiple, input_color_order,
-  input_range, source_checkpoint_sha256, training_data, training_steps, graph_rewrites
+  input_range, source_checkpoint_sha256, training_data, training_steps, confidence_definition, graph_rewrites
 Only the standard ONNX domain, no Loop / Scan / If, opset 17. The traced graph goes through
 ``rresm_infer.optimize`` before it is written (ConvTranspose3d as a sub-pixel Conv, the 16 -> 1 head conv as tap
 convolutions: onnxruntime's CPU provider ran the plain trace 1.1-1.2x slower), so ``--verify`` checks the graph that
@@ -26,6 +27,7 @@ import torch
 
 from rresm_infer.optimize import optimize_model
 
+from .regression import CONFIDENCE_DEFINITION
 from .rresm import RRESM
 from .train import build_model, file_sha256, load_checkpoint
 
@@ -34,19 +36,22 @@ OPSET = 17
 # a pixel's matching cost is nearly flat and can multiply them by 10-100 on a few pixels, so parity bounds 99 % of
 # the pixels at 1e-3 px and every pixel at 0.05 px.
 PARITY_P99_PX, PARITY_MAX_PX = 1e-3, 0.05
+# The confidence is a sum of softmax probabilities, upstream of the refinement: float rounding only.
+PARITY_CONFIDENCE_MAX = 1e-3
 FORBIDDEN_OPS = {"Loop", "Scan", "If"}
-INPUT_NAMES, OUTPUT_NAME = ("left", "right"), "disparity"
+INPUT_NAMES, OUTPUT_NAMES = ("left", "right"), ("disparity", "confidence")
+OUTPUT_NAME = OUTPUT_NAMES[0]
 
 
 class Exportable(torch.nn.Module):
-    """The eval-mode network with the graph's input and output names; only the refined output."""
+    """The eval-mode network as the graph has it: the refined disparity and the confidence, nothing of training."""
 
     def __init__(self, model: RRESM) -> None:
         super().__init__()
         self.model = model.eval()
 
-    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
-        return self.model(left, right)
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.model.forward_with_confidence(left, right)
 
 
 def deployed_parameter_count(model: RRESM) -> int:
@@ -66,12 +71,12 @@ def export_model(model: RRESM, path: str | Path, metadata: dict[str, str], sampl
     multiple = model.config.pad_multiple
     h, w = sample_size or (2 * multiple, 7 * multiple)
     sample = (torch.rand(1, 3, h, w), torch.rand(1, 3, h, w))
-    dynamic = {name: {0: "N", 2: "H", 3: "W"} for name in (*INPUT_NAMES, OUTPUT_NAME)}
+    dynamic = {name: {0: "N", 2: "H", 3: "W"} for name in (*INPUT_NAMES, *OUTPUT_NAMES)}
     tmp = path.with_suffix(".tmp.onnx")
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and tracer notices
         torch.onnx.export(
-            Exportable(model), sample, str(tmp), input_names=list(INPUT_NAMES), output_names=[OUTPUT_NAME],
+            Exportable(model), sample, str(tmp), input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
             dynamic_axes=dynamic, opset_version=OPSET, do_constant_folding=True, dynamo=False,
         )
     graph = onnx.load(str(tmp))
@@ -97,7 +102,7 @@ def check_graph(graph: onnx.ModelProto) -> None:
     control = sorted({o for _, o in ops} & FORBIDDEN_OPS)
     if control:
         raise ValueError(f"graph uses control-flow operators: {control}")
-    if [i.name for i in graph.graph.input] != list(INPUT_NAMES) or [o.name for o in graph.graph.output] != [OUTPUT_NAME]:
+    if [i.name for i in graph.graph.input] != list(INPUT_NAMES) or [o.name for o in graph.graph.output] != list(OUTPUT_NAMES):
         raise ValueError("graph inputs/outputs do not follow the contract")
 
 
@@ -106,17 +111,18 @@ def initializer_bytes(graph: onnx.ModelProto) -> int:
 
 
 class Parity(NamedTuple):
-    """|torch - onnxruntime| disparity (px) over one pair's pixels."""
+    """|torch - onnxruntime| disparity (px) and confidence over one pair's pixels."""
 
     max: float
     p99: float  # 99th percentile
+    confidence_max: float
 
     def ok(self) -> bool:
-        return self.p99 <= PARITY_P99_PX and self.max <= PARITY_MAX_PX
+        return self.p99 <= PARITY_P99_PX and self.max <= PARITY_MAX_PX and self.confidence_max <= PARITY_CONFIDENCE_MAX
 
 
 def parity(model: RRESM, onnx_path: str | Path, pairs: list[tuple[np.ndarray, np.ndarray]]) -> list[Parity]:
-    """|torch - onnxruntime| disparity for each pair of [N, 3, H, W] float32 arrays."""
+    """|torch - onnxruntime| disparity and confidence for each pair of [N, 3, H, W] float32 arrays."""
     import onnxruntime as ort
 
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
@@ -124,10 +130,11 @@ def parity(model: RRESM, onnx_path: str | Path, pairs: list[tuple[np.ndarray, np
     out = []
     for left, right in pairs:
         with torch.no_grad():
-            ref = model(torch.from_numpy(left), torch.from_numpy(right)).numpy()
-        got = session.run([OUTPUT_NAME], {"left": left, "right": right})[0]
+            ref, ref_conf = (t.numpy() for t in model.forward_with_confidence(torch.from_numpy(left),
+                                                                              torch.from_numpy(right)))
+        got, got_conf = session.run(list(OUTPUT_NAMES), {"left": left, "right": right})
         diff = np.abs(ref - got)
-        out.append(Parity(float(diff.max()), float(np.percentile(diff, 99))))
+        out.append(Parity(float(diff.max()), float(np.percentile(diff, 99)), float(np.abs(ref_conf - got_conf).max())))
     return out
 
 
@@ -162,6 +169,7 @@ def checkpoint_metadata(ckpt_path: str | Path, ckpt: dict, version: str) -> dict
         "source_checkpoint_sha256": file_sha256(ckpt_path),
         "training_data": str(ckpt.get("training_data", "none (untrained)")),
         "training_steps": str(ckpt.get("step", 0)),
+        "confidence_definition": CONFIDENCE_DEFINITION,
     }
 
 
@@ -196,10 +204,11 @@ def main(argv: list[str] | None = None) -> None:
         else:
             print(f"{args.real}: absent, real-pair parity skipped")
         diffs = parity(model, args.out, pairs)
-        print("|disparity difference| px, max / 99th percentile:",
-              ", ".join(f"{n}: {d.max:.2e} / {d.p99:.2e}" for n, d in zip(names, diffs)))
+        print("|disparity difference| px, max / 99th percentile; |confidence difference| max:",
+              ", ".join(f"{n}: {d.max:.2e} / {d.p99:.2e}; {d.confidence_max:.2e}" for n, d in zip(names, diffs)))
         if not all(d.ok() for d in diffs):
-            raise SystemExit(f"{args.out}: parity above {PARITY_MAX_PX:g} px max or {PARITY_P99_PX:g} px on 99 % of pixels")
+            raise SystemExit(f"{args.out}: parity above {PARITY_MAX_PX:g} px max or {PARITY_P99_PX:g} px on 99 % of "
+                             f"pixels, or confidence above {PARITY_CONFIDENCE_MAX:g}")
 
 
 if __name__ == "__main__":

@@ -1,11 +1,26 @@
 """Disparity regression: a 3D head per stage, then the soft-argmin expectation over disparities."""
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from .aggregation import convbn3d
+
+# Half-width (full-resolution px) of the confidence window: +-8 px is +-2 planes at 1/4 resolution, +-8 planes in
+# "full" mode. Measured on the shipped checkpoint against +-4 px, the normalised entropy and the peak probability
+# (mean AUSE, synthetic held-out pairs 900000-9 / the 4 shared real GT frames): +-8 px 0.183 / 0.599 px, +-4 px
+# 0.210 / 0.659, entropy 0.241 / 0.750, peak 0.272 / 0.833; on pairs 900010-19: +-8 px 0.230, +-12 px 0.271, the
+# distribution's standard deviation 0.281 (real: 0.620, 0.706).
+CONFIDENCE_RADIUS_PX = 8.0
+QUARTER_PLANE_PX = 4.0  # the cost volume has max_disparity / 4 planes (rresm.py): 4 px apart
+CONFIDENCE_DEFINITION = (
+    "largest softmax mass of the network's disparity distribution (pred1 head, before HFDO and the photometric "
+    "refinement) within any window of +-8 px (+-2 planes at 1/4 resolution), bilinearly upsampled; 1 = one sharp "
+    "peak, low = flat or two-peaked"
+)
 
 
 class DisparityHead(nn.Module):
@@ -45,18 +60,63 @@ class DisparityHead(nn.Module):
         mean; HFDO adds m back last (measured, OpenVINO bf16: mean disparity change 0.065 / 0.133 px -> 0.047 /
         0.042 px on Middlebury / SCARED d1k1; onnxruntime f32 moved by at most 2.3e-5 px).
         """
+        return self.regress(self.probabilities(cost, size), size)
+
+    def centred_with_confidence(
+        self, cost: torch.Tensor, size: tuple[int, int]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`centred` and the confidence [N, 1, H, W] of the same softmax: one head pass for both."""
+        prob = self.probabilities(cost, size)
+        centred, offset = self.regress(prob, size)
+        return centred, offset, self.confidence(prob, size)
+
+    def probabilities(self, cost: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        """The softmax over disparity planes: [N, max_disp, H, W] in "full" mode, [N, D, h, w] in "quarter"."""
         logits = self.head(cost)  # [N, 1, D, h, w]
         if self.mode == "full":
             logits = F.interpolate(logits, size=(self.max_disp, *size), mode="trilinear", align_corners=False)
-            prob = torch.softmax(logits[:, 0], 1)  # [N, max_disp, H, W]
+        return torch.softmax(logits[:, 0], 1)
+
+    def regress(self, prob: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The soft-argmin of ``prob``, centred as :meth:`centred` returns it."""
+        if self.mode == "full":
             values = torch.arange(self.max_disp, dtype=prob.dtype, device=prob.device)
             disp = (prob * values.view(1, -1, 1, 1)).sum(1, keepdim=True)  # [N, 1, H, W]
             offset = disp.mean((2, 3), keepdim=True)  # [N, 1, 1, 1]
             return disp - offset, offset
-        prob = torch.softmax(logits[:, 0], 1)  # [N, D, h, w]
         scale = self.max_disp / prob.shape[1]
         values = torch.arange(prob.shape[1], dtype=prob.dtype, device=prob.device) * scale
         disp = (prob * values.view(1, -1, 1, 1)).sum(1, keepdim=True)  # [N, 1, h, w], full-resolution pixels
         offset = disp.mean((2, 3), keepdim=True)  # [N, 1, 1, 1]
         disp = F.conv2d(F.pad(disp - offset, (1, 1, 1, 1), mode="replicate"), self.smooth)  # [N, 1, h, w]
         return F.interpolate(disp, size=size, mode="bilinear", align_corners=False), offset  # [N, 1, H, W]
+
+    def confidence(self, prob: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        """[N, 1, H, W] in [0, 1]: :func:`window_mass` within +-CONFIDENCE_RADIUS_PX, bilinearly upsampled (weights
+        summing to one keep it in [0, 1]; the clamp only absorbs rounding)."""
+        spacing = 1.0 if self.mode == "full" else QUARTER_PLANE_PX  # a Python number: the window is the graph's
+        mass = window_mass(prob, max(1, round(CONFIDENCE_RADIUS_PX / spacing)))  # [N, 1, h, w]
+        if tuple(mass.shape[-2:]) != tuple(size):
+            mass = F.interpolate(mass, size=size, mode="bilinear", align_corners=False)  # [N, 1, H, W]
+        return mass.clamp(0.0, 1.0)
+
+
+def window_mass(prob: torch.Tensor, radius: int) -> torch.Tensor:
+    """[N, P, h, w] distribution over planes -> [N, 1, h, w]: the largest probability mass in any window of
+    2 radius + 1 neighbouring planes.
+
+    Why the largest window and not the window around the argmax: the two agree wherever the distribution has one
+    peak, and where two peaks tie (a fuzzy boundary, a repeated texture) the argmax jumps between them under
+    rounding noise, while this stays continuous in the probabilities, so two runtimes agree to float precision.
+    A flat or two-peaked distribution gives a low mass, one sharp peak a mass near 1. Plain ops: an AveragePool
+    along the planes and a ReduceMax.
+    """
+    k = 2 * radius + 1
+    sums = F.avg_pool3d(prob[:, None], (k, 1, 1), stride=1, padding=(radius, 0, 0), count_include_pad=True) * k
+    return sums.amax(2)  # [N, 1, h, w]
+
+
+def normalised_entropy_confidence(prob: torch.Tensor) -> torch.Tensor:
+    """[N, P, h, w] -> [N, 1, h, w]: 1 - H(p) / log P, the alternative definition measured against window_mass."""
+    entropy = -(prob * prob.clamp_min(1e-12).log()).sum(1, keepdim=True)
+    return 1.0 - entropy / math.log(prob.shape[1])

@@ -28,7 +28,8 @@ class RRESM(nn.Module):
     """left, right: [N, 3, H, W] RGB in [0, 1], H and W multiples of ``config.pad_multiple``.
 
     Training mode returns all three stages; eval mode returns only the refined disparity [N, 1, H, W], so the
-    pred0 head (a training-only branch) never reaches the exported graph.
+    pred0 head (a training-only branch) never reaches the exported graph; ``forward_with_confidence`` (eval mode)
+    adds the confidence map the exported graph carries as its second output.
     """
 
     def __init__(self, config: RRESMConfig) -> None:
@@ -47,19 +48,39 @@ class RRESM(nn.Module):
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> Predictions | torch.Tensor:
         size = left.shape[-2:]
+        context, cost0, cost1 = self._costs(left, right)
+        centred1, offset1 = self.head1.centred(cost1, size)  # pred1 - its mean, the mean (see DisparityHead.centred)
+        refined = self._refined(left, right, centred1, offset1, context)
+        if not self.training:
+            return refined
+        return Predictions(self.head0(cost0, size), centred1 + offset1, refined)
+
+    def forward_with_confidence(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Eval mode's disparity [N, 1, H, W] (the same numbers as ``forward``) and the confidence [N, 1, H, W] in
+        [0, 1] of the pred1 head's own softmax (DisparityHead.confidence): what the exported graph returns."""
+        if self.training:
+            raise RuntimeError("forward_with_confidence is for eval mode (model.eval())")
+        size = left.shape[-2:]
+        context, _, cost1 = self._costs(left, right)
+        centred1, offset1, confidence = self.head1.centred_with_confidence(cost1, size)
+        return self._refined(left, right, centred1, offset1, context), confidence
+
+    def _costs(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(left context [N, 96, H/4, W/4], cost0, cost1 [N, c, D, H/4, W/4])."""
         n = left.shape[0]
         # Both views through the feature net as one batch: one pass, the same weights.
         features, context = self.feature(torch.cat([left, right], 0))  # [2N, C, H/4, W/4], [2N, 96, H/4, W/4]
         volume = build_gwc_volume(features[:n], features[n:], self.config.max_disparity // 4, self.config.groups)
         cost0, cost1 = self.aggregation(volume)  # [N, c, D, H/4, W/4] each
-        centred1, offset1 = self.head1.centred(cost1, size)  # pred1 - its mean, the mean (see DisparityHead.centred)
-        if self.hfdo is not None:
-            refined = self.hfdo(centred1, context[:n], offset1)
-        else:
-            refined = centred1 + offset1
-        if not self.training:
-            return refined if self.refine is None else self.refine(left, right, refined)
-        return Predictions(self.head0(cost0, size), centred1 + offset1, refined)
+        return context[:n], cost0, cost1
+
+    def _refined(self, left: torch.Tensor, right: torch.Tensor, centred1: torch.Tensor, offset1: torch.Tensor,
+                 context: torch.Tensor) -> torch.Tensor:
+        """HFDO on pred1, then (eval mode only) the photometric refinement: [N, 1, H, W] px."""
+        refined = self.hfdo(centred1, context, offset1) if self.hfdo is not None else centred1 + offset1
+        if self.training or self.refine is None:
+            return refined
+        return self.refine(left, right, refined)
 
     def train(self, mode: bool = True) -> "RRESM":
         super().train(mode)

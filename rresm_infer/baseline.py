@@ -109,3 +109,37 @@ def sgbm_disparity(
     disparity = raw.astype(np.float32) / np.float32(SGBM_FIXED_POINT)
     disparity[raw <= 0] = np.nan  # invalid is (minDisparity - 1) * 16; 0 means no measurable shift
     return fill_holes(disparity) if fill else disparity
+
+
+def right_view_disparity(left: np.ndarray, right: np.ndarray, config: SGBMConfig = SGBMConfig()) -> np.ndarray:
+    """Right-view disparity (px, NaN = no answer) by StereoSGBM on the mirrored pair: mirrored, the right view is a
+    left view whose matches lie to its left, so the same matcher answers for it."""
+    return sgbm_disparity(right[:, ::-1].copy(), left[:, ::-1].copy(), config)[:, ::-1].copy()
+
+
+def left_right_confidence(disparity: np.ndarray, right_disparity: np.ndarray) -> np.ndarray:
+    """SGBM's left-right check as a confidence in [0, 1]: 0 where the left disparity is missing (raw SGBM declined:
+    its uniqueness ratio, its own left-right check or the speckle filter), else 1 / (1 + |d_L(x) - d_R(x - d_L)|)
+    with d_R read at the nearest column, 0 where that column is outside the image or has no right disparity.
+    The ranking inside the kept pixels is the consistency itself: two independent matches that agree to 0.1 px
+    are more trustworthy than two that agree to 1 px."""
+    d = np.asarray(disparity, dtype=np.float32)
+    h, w = d.shape
+    with np.errstate(invalid="ignore"):
+        kept = np.isfinite(d) & (d > 0)
+    cols = np.round(np.arange(w, dtype=np.float32)[None] - np.where(kept, d, 0)).astype(np.int64)
+    inside = kept & (cols >= 0) & (cols < w)
+    seen = right_disparity[np.arange(h)[:, None], np.clip(cols, 0, w - 1)]
+    diff = np.abs(d - seen)
+    with np.errstate(invalid="ignore"):
+        ok = inside & np.isfinite(diff)
+    return np.where(ok, 1.0 / (1.0 + np.where(ok, diff, 0.0)), 0.0).astype(np.float32)
+
+
+def sgbm_with_confidence(
+    left: np.ndarray, right: np.ndarray, config: SGBMConfig = SGBMConfig()
+) -> tuple[np.ndarray, np.ndarray]:
+    """(SGBM disparity with holes filled, :func:`left_right_confidence`): the classical reference of a dense map
+    with a confidence, for the sparsification curves of ``rresm-eval``."""
+    raw = sgbm_disparity(left, right, config)
+    return fill_holes(raw), left_right_confidence(raw, right_view_disparity(left, right, config))

@@ -241,15 +241,18 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
 @click.option("--max-pixels", type=int, default=DEFAULT_MAX_PIXELS, show_default=True,
               callback=check_max_pixels_option,
               help="Largest image (width x height, per view) accepted; the network needs ~1 KB of memory a pixel.")
+@click.option("--min-confidence", type=click.FloatRange(0, 1), default=None,
+              help="Pixels below this network confidence (0..1) are not valid; 0 keeps all. Graphs without a "
+                   "confidence output ignore it.  [default: 0.8]")
 def main(left, right, calib, output, model, provider, alpha, scale, focal_px, baseline_mm, as_json,
-         save_rectified, ply, no_alignment_check, stacked, max_pixels) -> None:
+         save_rectified, ply, no_alignment_check, stacked, max_pixels, min_confidence) -> None:
     """Depth in millimetres from a stereo endoscope pair: LEFT RIGHT images, folders of images, or videos.
 
     Folders pair by file name: the same names on both sides, or names that differ only by a left/right word
     (left/right, L/R, 0/1, im0/im1; e.g. Left_Image.png + Right_Image.png, 001_L.png + 001_R.png)."""
     from tqdm import tqdm
 
-    from .estimator import DepthEstimator
+    from .estimator import DEFAULT_MIN_CONFIDENCE, DepthEstimator
     from .writers import summary, write_outputs
 
     # Warnings are printed below (or put in the JSON); without a handler Python would print them a second time.
@@ -264,6 +267,7 @@ def main(left, right, calib, output, model, provider, alpha, scale, focal_px, ba
     estimator = DepthEstimator(
         model=model, calibration=calib, providers=provider, alpha=alpha, scale=scale,
         focal_px=focal_px, baseline_mm=baseline_mm, alignment_check=not no_alignment_check, max_pixels=max_pixels,
+        min_confidence=DEFAULT_MIN_CONFIDENCE if min_confidence is None else min_confidence,
     )
     report = []
     progress = tqdm(pairs, total=total, unit="pair", file=sys.stderr, disable=as_json or total == 1)

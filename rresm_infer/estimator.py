@@ -16,6 +16,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Mapping
 
+import cv2
 import numpy as np
 
 from .alignment import AlignmentCheck, check_alignment, identical_views_warning
@@ -47,6 +48,12 @@ MIN_NETWORK_SIDE_PX = 256
 MIN_DISPARITY_PX = 2.0
 # Depth PNGs store round(mm * 256) in uint16: anything above this is written as 0 (unknown).
 PNG_MAX_DEPTH_MM = 65535 / PNG_SCALE
+# Pixels whose network confidence (graph output ``confidence``, metadata ``confidence_definition``) is below this
+# are not valid. Measured with the shipped checkpoint on the four shared real GT frames (Middlebury Motorcycle,
+# Teddy, Cones, KITTI 000005): 0.8 drops 2.4 % of their GT pixels (at most 4.4 %, KITTI), 94 % of the dropped have
+# an error over 3 px; 0.9 drops 5.4 % (10 % on KITTI) at 88 %. Most gross errors are confident (a wrong single
+# peak): 0.8 removes 10 % of them; the threshold guards against the flat and two-peaked cases, not all errors.
+DEFAULT_MIN_CONFIDENCE = 0.8
 
 
 def _frozen(a: np.ndarray | None) -> np.ndarray | None:
@@ -72,6 +79,7 @@ class StereoResult:
     warnings: tuple[str, ...]
     color_order: str = "BGR"
     alignment: AlignmentCheck | None = None  # None when the estimator was built with alignment_check=False
+    confidence: np.ndarray | None = None  # float32 in [0, 1] like disparity; None from a graph without that output
     _rectifier: StereoRectifier | None = field(default=None, repr=False)
 
     def depth_original(self) -> np.ndarray | None:
@@ -118,6 +126,9 @@ class DepthEstimator:
 
     ``max_pixels`` (per view, default ``images.DEFAULT_MAX_PIXELS``, DCI 4K) refuses larger images from their header,
     before they are decoded or reach the network.
+
+    ``min_confidence`` (default ``DEFAULT_MIN_CONFIDENCE``, in [0, 1]; 0 keeps every pixel): ``valid`` also needs the
+    network's confidence at least this, where the graph has a confidence output.
     """
 
     def __init__(
@@ -139,7 +150,11 @@ class DepthEstimator:
         trt_engine_cache_path: str | Path | None = None,
         io_binding: bool | None = None,
         max_pixels: int = DEFAULT_MAX_PIXELS,
+        min_confidence: float = DEFAULT_MIN_CONFIDENCE,
     ) -> None:
+        if not (0.0 <= min_confidence <= 1.0):  # also refuses NaN
+            raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence}")
+        self.min_confidence = float(min_confidence)
         self.max_pixels = check_max_pixels(max_pixels)  # per view; see rresm_infer.images
         self.alignment_check = bool(alignment_check)
         self.color_order = check_color_order(color_order)
@@ -252,20 +267,20 @@ class DepthEstimator:
         t2 = time.perf_counter()
         timings["preprocess"] = (t2 - t1) * 1e3
 
-        raw = self.session.run(batch_l, batch_r)
+        raw, raw_confidence = _run_network(self.session, batch_l, batch_r)
         t3 = time.perf_counter()
         timings["inference"] = (t3 - t2) * 1e3
-        net_disparity = unpad(raw, pad)[0, 0]  # the padded border is not ours to judge
-        if not np.all(np.isfinite(net_disparity)):
-            bad = int(np.count_nonzero(~np.isfinite(net_disparity)))
-            raise InferenceError(
-                f"model output has {bad} non-finite disparities of {net_disparity.size}", self.model_path
-            )
-
+        net_disparity = self._finite(unpad(raw, pad)[0, 0], "disparities")  # the padded border is not ours to judge
         disparity = resize_disparity(net_disparity, (w, h))
+        confidence = None
+        if raw_confidence is not None:
+            net_confidence = self._finite(unpad(raw_confidence, pad)[0, 0], "confidences")
+            confidence = resize_confidence(net_confidence, (w, h))
         # max_disparity is in network pixels; at input resolution it grows with the same width ratio.
         max_disp = self.session.max_disparity * (w / net_size[0])
         valid = valid_disparity(disparity, max_disp, content)
+        if confidence is not None:
+            valid &= confidence >= self.min_confidence
         focal, baseline, Q = self._geometry(rect, w, h)
         depth = None
         if focal is not None:
@@ -289,8 +304,16 @@ class DepthEstimator:
             warnings=tuple(warnings),
             color_order=self.color_order,
             alignment=alignment,
+            confidence=_frozen(confidence),
             _rectifier=rect,
         )
+
+    def _finite(self, net_map: np.ndarray, what: str) -> np.ndarray:
+        """The network's map, or an InferenceError naming the model where any value is NaN or infinite."""
+        if not np.all(np.isfinite(net_map)):
+            bad = int(np.count_nonzero(~np.isfinite(net_map)))
+            raise InferenceError(f"model output has {bad} non-finite {what} of {net_map.size}", self.model_path)
+        return net_map
 
     def _geometry(
         self, rect: StereoRectifier | None, w: int, h: int
@@ -307,6 +330,23 @@ class DepthEstimator:
         """uint8 H x W x 3 (estimator order) -> float32 1 x 3 x h x w RGB in [0, 1]."""
         rgb = convert_color_order(resize_image(image, size), self.color_order, "RGB")
         return (np.transpose(rgb, (2, 0, 1))[None].astype(np.float32)) / np.float32(255.0)
+
+
+def _run_network(session, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """(disparity, confidence or None) from the session; a stand-in with ``run`` alone (the benchmark's PyTorch
+    session) gives no confidence."""
+    run_outputs = getattr(session, "run_outputs", None)
+    if run_outputs is None:
+        return session.run(left, right), None
+    out = run_outputs(left, right)
+    return out.disparity, out.confidence
+
+
+def resize_confidence(confidence: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The network-resolution confidence on the (width, height) input grid, bilinearly, clipped to [0, 1]."""
+    if confidence.shape[::-1] != tuple(size):
+        confidence = cv2.resize(confidence, size, interpolation=cv2.INTER_LINEAR)
+    return np.clip(confidence, 0.0, 1.0).astype(np.float32, copy=False)
 
 
 def _input_warnings(

@@ -31,20 +31,21 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .baseline import SGBMConfig, sgbm_disparity
+from .baseline import SGBMConfig, sgbm_disparity, sgbm_with_confidence
 from .cli import PROVIDERS, OneLineErrors, check_alpha
 from .depth import depth_from_disparity, valid_disparity
 from .errors import ImageError, InferenceError, RRESMError
 from .formats import DISPARITY_SUFFIXES, IMAGE_SUFFIXES, atomic_write, list_folder_pairs, read_disparity, read_uint16_png
 from .images import load_image
 from .metrics import (DEFAULT_MAX_DISPARITY, DisparityMetrics, band_epe, boundary_mask, depth_coverage, depth_mae,
-                      disparity_metrics, disparity_report, scared_mae)
+                      disparity_metrics, disparity_report, scared_mae, sparsification)
 
 if TYPE_CHECKING:
     from .estimator import DepthEstimator
 
-# (left BGR uint8 HxWx3, right BGR uint8 HxWx3) -> left-view disparity float HxW in px, NaN / <= 0 = no answer
-Predictor = Callable[[np.ndarray, np.ndarray], np.ndarray]
+# (left BGR uint8 HxWx3, right BGR uint8 HxWx3) -> left-view disparity float HxW in px, NaN / <= 0 = no answer, or
+# (disparity, confidence HxW: higher = more trusted) for a method whose errors the confidence is scored on
+Predictor = Callable[[np.ndarray, np.ndarray], "np.ndarray | tuple[np.ndarray, np.ndarray]"]
 # (raw left BGR, raw right BGR) -> Z (mm) on the original left grid, NaN = no answer
 DepthPredictor = Callable[[np.ndarray, np.ndarray], np.ndarray]
 Row = dict[str, str | float | int]
@@ -195,15 +196,36 @@ def _metrics_row(report: Mapping[str, DisparityMetrics]) -> dict[str, float | in
     return row
 
 
-def _timed(method: str, predict: Callable[[np.ndarray, np.ndarray], np.ndarray], left: np.ndarray,
-           right: np.ndarray, shape: tuple[int, ...], what: str) -> tuple[np.ndarray, float]:
-    """``predict(left, right)`` and its wall time; a map of another shape than the GT's is an InferenceError."""
+def _timed(method: str, predict: Callable[[np.ndarray, np.ndarray], object], left: np.ndarray,
+           right: np.ndarray, shape: tuple[int, ...], what: str, split: Callable = np.asarray) -> tuple[object, float]:
+    """``split(predict(left, right))`` and its wall time; a map of another shape than the GT's is an
+    InferenceError."""
     start = time.perf_counter()
-    out = np.asarray(predict(left, right))
+    out = split(predict(left, right))
     seconds = time.perf_counter() - start
-    if out.shape != shape:
-        raise InferenceError(f"{method} returned a {out.shape} map for {what} of size {shape}")
+    first = out[0] if isinstance(out, tuple) else out
+    if first.shape != shape:
+        raise InferenceError(f"{method} returned a {first.shape} map for {what} of size {shape}")
     return out, seconds
+
+
+def _split(out: object) -> tuple[np.ndarray, np.ndarray | None]:
+    """A predictor's answer as (disparity, confidence or None)."""
+    if isinstance(out, tuple):
+        return np.asarray(out[0]), np.asarray(out[1])
+    return np.asarray(out), None
+
+
+def confidence_columns(disparity: np.ndarray, confidence: np.ndarray | None, gt: np.ndarray,
+                       max_disparity: float) -> dict[str, float]:
+    """``ause`` (px) and ``epe_keep50_ratio`` of :func:`rresm_infer.metrics.sparsification` over all GT pixels;
+    NaN for a method without a confidence, so every row has the same columns."""
+    if confidence is None:
+        return {"ause": math.nan, "epe_keep50_ratio": math.nan}
+    if confidence.shape != disparity.shape:
+        raise InferenceError(f"confidence of shape {confidence.shape} for a disparity of shape {disparity.shape}")
+    sp = sparsification(disparity, gt, confidence, max_disparity=max_disparity)
+    return {"ause": sp.ause, "epe_keep50_ratio": sp.epe_keep50_ratio}
 
 
 def evaluate_pairs(
@@ -218,7 +240,8 @@ def evaluate_pairs(
     Each row holds ``pair``, ``method``, ``scale``, ``seconds`` (the predictor's wall time), the metrics of
     :func:`rresm_infer.metrics.disparity_report` over all GT pixels and, as ``noc_*``, over non-occluded ones, the
     EPE per GT disparity band (``epe_d0_8`` ... ``epe_d64_``, :func:`rresm_infer.metrics.band_epe`) and ``epe_edge``,
-    the EPE within 2 px of a GT disparity jump (:func:`rresm_infer.metrics.boundary_mask`).
+    the EPE within 2 px of a GT disparity jump (:func:`rresm_infer.metrics.boundary_mask`), and for a predictor
+    that returns a confidence ``ause`` and ``epe_keep50_ratio`` (:func:`confidence_columns`; NaN otherwise).
     """
     rows: list[Row] = []
     for full in samples:
@@ -226,12 +249,13 @@ def evaluate_pairs(
             sample = scaled_sample(full, scale)
             edges = boundary_mask(sample.gt)
             for method, predict in predictors.items():
-                disparity, seconds = _timed(method, predict, sample.left, sample.right, sample.gt.shape,
-                                            f"pair {sample.name}")
+                (disparity, confidence), seconds = _timed(method, predict, sample.left, sample.right,
+                                                          sample.gt.shape, f"pair {sample.name}", _split)
                 report = disparity_report(disparity, sample.gt, sample.nonoccluded, max_disparity)
                 rows.append({"pair": sample.name, "method": method, "scale": scale, "seconds": seconds,
                              **_metrics_row(report), **band_epe(disparity, sample.gt, max_disparity=max_disparity),
-                             "epe_edge": disparity_metrics(disparity, sample.gt, edges, max_disparity).epe})
+                             "epe_edge": disparity_metrics(disparity, sample.gt, edges, max_disparity).epe,
+                             **confidence_columns(disparity, confidence, sample.gt, max_disparity)})
     return rows
 
 
@@ -277,6 +301,7 @@ def _json_safe(value: object) -> object:
 
 DISPARITY_COLUMNS = (("EPE", "epe"), ("bad3", "bad3"), ("D1", "d1"), ("cov%", "coverage"), ("nocEPE", "noc_epe"),
                      ("nocBad3", "noc_bad3"), ("nocEPEv", "noc_epe_valid"), ("ms", "seconds"))
+CONFIDENCE_COLUMNS = (("AUSE", "ause"), ("keep50", "epe_keep50_ratio"))
 BAND_COLUMNS = (("EPE<8", "epe_d0_8"), ("8-16", "epe_d8_16"), ("16-32", "epe_d16_32"), ("32-64", "epe_d32_64"),
                 ("64+", "epe_d64_"), ("edge", "epe_edge"))
 DEPTH_COLUMNS = (("MAE mm", "depth_mae_mm"), ("scored", "scored"), ("cov%", "coverage"), ("GT%", "gt_coverage"),
@@ -298,19 +323,26 @@ def format_table(summary: Mapping[str, Mapping[str, float | int]],
 
 
 def sgbm_predictors(config: SGBMConfig = SGBMConfig()) -> dict[str, Predictor]:
-    """The classical references: SGBM with holes filled (dense, comparable with the model) and raw SGBM."""
+    """The classical references: SGBM with holes filled (dense, comparable with the model), with its left-right
+    check as the confidence (:func:`rresm_infer.baseline.left_right_confidence`), and raw SGBM."""
     return {
-        "sgbm_filled": lambda left, right: sgbm_disparity(left, right, config, fill=True),
+        "sgbm_filled": lambda left, right: sgbm_with_confidence(left, right, config),
         "sgbm_raw": lambda left, right: sgbm_disparity(left, right, config),
     }
 
 
 def model_predictor(model: Path, providers: str = "auto") -> Predictor:
-    """The RRESM model through the runtime's estimator, on already rectified pairs (no calibration)."""
+    """The RRESM model through the runtime's estimator, on already rectified pairs (no calibration): its disparity
+    and, where the graph has one, its confidence."""
     from .estimator import DepthEstimator  # imported here: SGBM-only use needs no onnxruntime session stack
 
     estimator = DepthEstimator(model=model, calibration=None, providers=providers)
-    return lambda left, right: estimator.predict(left, right).disparity
+
+    def predict(left: np.ndarray, right: np.ndarray) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        result = estimator.predict(left, right)
+        return result.disparity if result.confidence is None else (result.disparity, result.confidence)
+
+    return predict
 
 
 def select_pairs(data: Path, limit: int | None = None) -> list[PairFiles]:
@@ -546,4 +578,7 @@ def main(data: tuple[Path, ...], model: Path, max_disparity: float, limit: int |
     if columns is DISPARITY_COLUMNS:
         click.echo("EPE by GT disparity band (px) and within 2 px of a GT disparity jump:")
         click.echo(format_table(summary, BAND_COLUMNS))
+        click.echo("Confidence: AUSE (px) and EPE of the most confident half / EPE of all (model: its confidence "
+                   "output; sgbm_filled: SGBM's left-right check):")
+        click.echo(format_table(summary, CONFIDENCE_COLUMNS))
     click.echo(f"results in {out}")

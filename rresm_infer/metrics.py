@@ -221,3 +221,80 @@ def scared_mae(frames: Iterable[tuple[Hashable, float | None]]) -> float:
     """
     means = keyframe_means(frames)
     return float(np.mean(list(means.values()))) if means else math.nan
+
+
+# Removal fractions of a sparsification curve: 0, 0.05, ..., 0.95 (the field's usual 20 steps).
+SPARSIFICATION_FRACTIONS = tuple(round(0.05 * i, 2) for i in range(20))
+KEEP_HALF_FRACTION = 0.5
+
+
+@dataclass(frozen=True)
+class Sparsification:
+    """How well a confidence ranks a method's errors (Ilg et al. 2018; Poggi et al. 2020).
+
+    ``curve[i]``: EPE (px) of the GT pixels left after removing the ``fractions[i]`` least confident; ``oracle[i]``
+    the same removing the largest true errors first. ``ause``: area between the two over the fractions (px, 0 =
+    the confidence orders the errors perfectly); ``epe_keep50_ratio``: EPE of the most confident half over the EPE
+    of all (1 = no better than chance, the target is <= 0.5)."""
+
+    fractions: tuple[float, ...]
+    curve: tuple[float, ...]
+    oracle: tuple[float, ...]
+    ause: float
+    epe_keep50_ratio: float
+
+
+def remaining_epe(error: np.ndarray, ranking: np.ndarray, fractions: tuple[float, ...]) -> np.ndarray:
+    """Mean of ``error`` over the pixels left after removing the ``floor(f n)`` lowest-``ranking`` ones, per f.
+
+    Pixels of equal ranking are removed in no particular order, so a tie group that straddles the cut counts with
+    its mean error (the expectation over orderings): SGBM's confidence is 0 on every pixel it left unanswered, and
+    an argsort would otherwise decide by pixel position."""
+    e = np.asarray(error, dtype=np.float64).ravel()
+    r = np.asarray(ranking, dtype=np.float64).ravel()
+    n = e.size
+    if n == 0:
+        return np.full(len(fractions), math.nan)
+    order = np.argsort(-r, kind="stable")  # most confident first
+    es, rs = e[order], r[order]
+    cumulative = np.concatenate([[0.0], np.cumsum(es)])
+    new_group = np.concatenate([[True], rs[1:] != rs[:-1]])
+    starts = np.flatnonzero(new_group)
+    ends = np.concatenate([starts[1:], [n]])
+    group = np.cumsum(new_group) - 1  # group of each sorted position
+    keep = np.maximum(n - np.floor(np.asarray(fractions) * n).astype(np.int64), 1)
+    s, t = starts[group[keep - 1]], ends[group[keep - 1]]  # the group of the last kept pixel: [s, t)
+    group_mean = (cumulative[t] - cumulative[s]) / (t - s)
+    return (cumulative[s] + (keep - s) * group_mean) / keep
+
+
+def sparsification(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    confidence: np.ndarray,
+    mask: np.ndarray | None = None,
+    max_disparity: float = DEFAULT_MAX_DISPARITY,
+    fractions: tuple[float, ...] = SPARSIFICATION_FRACTIONS,
+) -> Sparsification:
+    """Sparsification of ``pred``'s errors by ``confidence`` (higher = more trusted; NaN counts as 0) over the GT
+    pixels of :func:`disparity_metrics` (a missing prediction is disparity 0, as there). NaN fields when no GT
+    pixel is left."""
+    pred, gt = np.asarray(pred, dtype=np.float64), np.asarray(gt, dtype=np.float64)
+    confidence = np.asarray(confidence, dtype=np.float64)
+    _check_same_shape(pred, gt, confidence, mask)
+    sel = ground_truth_mask(gt, max_disparity)
+    if mask is not None:
+        sel &= np.asarray(mask, dtype=bool)
+    if not sel.any():
+        nan = tuple(math.nan for _ in fractions)
+        return Sparsification(tuple(fractions), nan, nan, math.nan, math.nan)
+    error = np.abs(np.where(valid_prediction_mask(pred), pred, 0.0)[sel] - gt[sel])
+    ranking = np.nan_to_num(confidence[sel], nan=0.0)
+    curve = remaining_epe(error, ranking, fractions)
+    oracle = remaining_epe(error, -error, fractions)
+    f = np.asarray(fractions, dtype=np.float64)
+    gap = curve - oracle
+    ause = float(np.sum(0.5 * (gap[1:] + gap[:-1]) * np.diff(f)))
+    half = remaining_epe(error, ranking, (KEEP_HALF_FRACTION,))[0]
+    ratio = float(half / curve[0]) if curve[0] > 0 else math.nan
+    return Sparsification(tuple(f.tolist()), tuple(curve.tolist()), tuple(oracle.tolist()), ause, ratio)

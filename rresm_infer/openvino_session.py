@@ -7,7 +7,7 @@ onnxruntime's fp32 with the same output to 0.01 px; bf16 2.6x, at a mean dispari
 it the bf16 rounding of the output disparity itself: 8 bits of mantissa are 0.25 px at 40 px and 0.5 px past 64).
 
 Same contract and checks as ``StereoSession`` (inputs ``left``/``right`` float32 [N, 3, H, W], output
-``disparity``, metadata ``pad_multiple`` and ``max_disparity``). The graph is compiled once per input shape (a
+``disparity`` and the optional ``confidence``, metadata ``pad_multiple`` and ``max_disparity``). The graph is compiled once per input shape (a
 static shape lets the plugin pick its kernels; a stream keeps one shape; the ``MAX_COMPILED_SHAPES`` most recently
 used stay compiled) and ``run`` is safe from many threads: each call takes an inference request of its own from a
 per-shape pool.
@@ -27,8 +27,8 @@ import numpy as np
 
 from .errors import InferenceError, ModelError, ProviderError
 from .formats import c_stderr_captured
-from .session import (INPUT_NAMES, MAX_PAD_MULTIPLE, OUTPUT_NAME, ModelMetadata, _check_file, _first_line,
-                      check_metadata, check_pair, int_metadata)
+from .session import (CONFIDENCE_NAME, INPUT_NAMES, MAX_PAD_MULTIPLE, OUTPUT_NAME, ModelMetadata, NetworkOutput,
+                      _check_file, _first_line, check_metadata, check_pair, checked_output, int_metadata)
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +102,10 @@ class OpenVINOSession(ModelMetadata):
             raise ModelError(f"graph inputs are {sorted(inputs)}, expected ['left', 'right']", self.path)
         if OUTPUT_NAME not in outputs:
             raise ModelError(f"graph outputs are {sorted(outputs)}, expected 'disparity'", self.path)
-        for name, port, channels in (*((n, inputs[n], 3) for n in INPUT_NAMES), (OUTPUT_NAME, outputs[OUTPUT_NAME], 1)):
+        self.has_confidence = CONFIDENCE_NAME in outputs
+        self._outputs = [OUTPUT_NAME, CONFIDENCE_NAME] if self.has_confidence else [OUTPUT_NAME]
+        for name, port, channels in (*((n, inputs[n], 3) for n in INPUT_NAMES),
+                                     *((n, outputs[n], 1) for n in self._outputs)):
             if port.get_element_type().get_type_name() != "f32":
                 raise ModelError(f"{name} must be a float32 tensor, got {port.get_element_type()}", self.path)
             shape = port.get_partial_shape()
@@ -133,6 +136,10 @@ class OpenVINOSession(ModelMetadata):
 
     def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """N x 3 x H x W float32 RGB [0, 1] pair -> N x 1 x H x W float32 disparity."""
+        return self.run_outputs(left, right).disparity
+
+    def run_outputs(self, left: np.ndarray, right: np.ndarray) -> NetworkOutput:
+        """N x 3 x H x W float32 RGB [0, 1] pair -> the disparity and (where the graph has it) the confidence."""
         check_pair(left, right, self.pad_multiple, self.path)
         try:
             compiled, requests = self._compiled_for(tuple(left.shape))
@@ -142,13 +149,10 @@ class OpenVINOSession(ModelMetadata):
                 request = compiled.create_infer_request()
             try:
                 request.infer({"left": np.ascontiguousarray(left), "right": np.ascontiguousarray(right)})
-                # The output tensor is the request's own memory, reused by its next inference: copy it out.
-                disparity = np.array(request.get_tensor(OUTPUT_NAME).data, dtype=np.float32, copy=True)
+                # The output tensors are the request's own memory, reused by its next inference: copy them out.
+                maps = [np.array(request.get_tensor(n).data, dtype=np.float32, copy=True) for n in self._outputs]
             finally:
                 requests.put(request)
         except Exception as e:
             raise InferenceError(f"OpenVINO run failed ({openvino_reason(e)})", self.path) from None
-        expected = (left.shape[0], 1, left.shape[2], left.shape[3])
-        if disparity.shape != expected:
-            raise InferenceError(f"model returned disparity of shape {disparity.shape}, expected {expected}", self.path)
-        return disparity
+        return checked_output(maps, left.shape, self.path)

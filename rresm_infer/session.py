@@ -1,7 +1,9 @@
 """An onnxruntime session for an RRESM stereo graph, with the graph contract checked on load.
 
 Contract: inputs ``left`` and ``right`` float32 [N, 3, H, W] RGB in [0, 1], output ``disparity`` float32
-[N, 1, H, W] in pixels (left view); H and W multiples of metadata ``pad_multiple``.
+[N, 1, H, W] in pixels (left view) and, in graphs exported since the confidence map, ``confidence`` float32
+[N, 1, H, W] in [0, 1] (metadata ``confidence_definition`` says what it is; older graphs without it still load,
+and give None); H and W multiples of metadata ``pad_multiple``.
 """
 from __future__ import annotations
 
@@ -28,6 +30,7 @@ ort.set_default_logger_severity(_ORT_LOG_SEVERITY)
 
 INPUT_NAMES = ("left", "right")
 OUTPUT_NAME = "disparity"
+CONFIDENCE_NAME = "confidence"  # optional second output
 _PROVIDER_ALIASES = {
     "cpu": "CPUExecutionProvider",
     "cuda": "CUDAExecutionProvider",
@@ -52,6 +55,14 @@ MAX_PAD_MULTIPLE = 256
 NETWORK_BYTES_PER_PIXEL = 1024
 
 ProviderSpec = str | tuple[str, Mapping[str, object]]
+
+
+class NetworkOutput(NamedTuple):
+    """One run's maps: disparity N x 1 x H x W float32 px; confidence the same shape in [0, 1], or None for a
+    graph without that output."""
+
+    disparity: np.ndarray
+    confidence: np.ndarray | None
 
 
 class ProviderPlan(NamedTuple):
@@ -243,6 +254,10 @@ class StereoSession(ModelMetadata):
         for name in INPUT_NAMES:
             _check_arg(inputs[name], channels=3, path=self.path)
         _check_arg(outputs[OUTPUT_NAME], channels=1, path=self.path)
+        self.has_confidence = CONFIDENCE_NAME in outputs
+        if self.has_confidence:
+            _check_arg(outputs[CONFIDENCE_NAME], channels=1, path=self.path)
+        self._outputs = [OUTPUT_NAME, CONFIDENCE_NAME] if self.has_confidence else [OUTPUT_NAME]
 
     def warmup(self, height: int, width: int) -> None:
         """One run at this (padded) network size, so the first real frame does not pay for allocation, cuDNN's
@@ -252,29 +267,31 @@ class StereoSession(ModelMetadata):
 
     def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """N x 3 x H x W float32 RGB [0, 1] pair -> N x 1 x H x W float32 disparity."""
+        return self.run_outputs(left, right).disparity
+
+    def run_outputs(self, left: np.ndarray, right: np.ndarray) -> NetworkOutput:
+        """N x 3 x H x W float32 RGB [0, 1] pair -> the disparity and (where the graph has it) the confidence."""
         check_pair(left, right, self.pad_multiple, self.path)
         try:
             if self.io_binding:
-                disparity = self._run_with_iobinding(left, right)
+                maps = self._run_with_iobinding(left, right)
             else:
-                (disparity,) = self._session.run([OUTPUT_NAME], {"left": left, "right": right})
+                maps = self._session.run(self._outputs, {"left": left, "right": right})
         except Exception as e:
             raise InferenceError(f"onnxruntime run failed ({_first_line(e)})", self.path) from None
-        expected = (left.shape[0], 1, left.shape[2], left.shape[3])
-        if disparity.shape != expected:
-            raise InferenceError(f"model returned disparity of shape {disparity.shape}, expected {expected}", self.path)
-        return disparity.astype(np.float32, copy=False)
+        return checked_output(maps, left.shape, self.path)
 
-    def _run_with_iobinding(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    def _run_with_iobinding(self, left: np.ndarray, right: np.ndarray) -> list[np.ndarray]:
         # A new binding per call: an IOBinding holds its inputs and outputs, so one shared binding would mix up
         # concurrent calls. Binding the output to the device lets the provider write it where it computes it; the
         # one copy to the host comes after the run, not as a host allocation inside it.
         binding = self._session.io_binding()
         binding.bind_cpu_input("left", np.ascontiguousarray(left))
         binding.bind_cpu_input("right", np.ascontiguousarray(right))
-        binding.bind_output(OUTPUT_NAME, *self._output_device)
+        for name in self._outputs:
+            binding.bind_output(name, *self._output_device)
         self._session.run_with_iobinding(binding)
-        return binding.copy_outputs_to_cpu()[0]
+        return binding.copy_outputs_to_cpu()
 
 
 def open_session(
@@ -295,6 +312,17 @@ def open_session(
             raise ProviderError(f"{', '.join(misplaced)} apply to onnxruntime's providers, not to {providers}")
         return OpenVINOSession(path, OPENVINO_PROVIDERS[providers.lower()], threads=intra_op_threads)
     return StereoSession(path, providers, intra_op_threads, **onnxruntime_options)
+
+
+def checked_output(maps: Sequence[np.ndarray], shape: tuple[int, ...], path: Path | None = None) -> NetworkOutput:
+    """A run's [disparity] or [disparity, confidence] as float32 N x 1 x H x W for an N x 3 x H x W input, or an
+    InferenceError naming the model."""
+    expected = (shape[0], 1, shape[2], shape[3])
+    for name, m in zip((OUTPUT_NAME, CONFIDENCE_NAME), maps):
+        if m.shape != expected:
+            raise InferenceError(f"model returned {name} of shape {m.shape}, expected {expected}", path)
+    disparity = maps[0].astype(np.float32, copy=False)
+    return NetworkOutput(disparity, maps[1].astype(np.float32, copy=False) if len(maps) > 1 else None)
 
 
 def check_pair(left: np.ndarray, right: np.ndarray, pad_multiple: int, path: Path | None = None) -> None:

@@ -5,7 +5,8 @@ then renamed into place together (``formats.write_all_or_nothing``). A failed re
 way of one output) or a SIGINT/SIGTERM leaves the previous outputs of that pair as they were and no temporaries.
 
 The uint16 PNGs (value x 256, 0 = unknown) hold 0..255.99 mm and 0..255.99 px; anything beyond is stored as
-unknown, so use the float TIFF where depths can be larger.
+unknown, so use the float TIFF where depths can be larger. ``<stem>_confidence.png`` is uint8, round(255 x
+confidence), written where the model has a confidence output.
 """
 from __future__ import annotations
 
@@ -69,6 +70,11 @@ def colorize_depth(depth: np.ndarray, colormap: int = cv2.COLORMAP_TURBO) -> np.
     return canvas
 
 
+def confidence_image(confidence: np.ndarray) -> np.ndarray:
+    """uint8 round(255 x confidence): 8 bits are 0.004 steps, finer than any threshold one would set."""
+    return np.rint(np.clip(confidence, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
 def encode_ply(points: np.ndarray, colors: np.ndarray | None = None) -> bytes:
     """Binary little-endian PLY of float32 x y z (mm) and optional uchar red green blue."""
     n = len(points)
@@ -98,6 +104,8 @@ def encode_outputs(
     files[f"{stem}_disparity.png"] = encode_uint16_png(valid_disparity)
     if result.depth is not None:
         files[f"{stem}_depth_color.png"] = encode_image(".png", colorize_depth(result.depth))
+    if result.confidence is not None:
+        files[f"{stem}_confidence.png"] = encode_image(".png", confidence_image(result.confidence))
     if save_rectified:
         for side, picture in (("left", result.rectified_left), ("right", result.rectified_right)):
             bgr = convert_color_order(picture, result.color_order, "BGR")
@@ -122,6 +130,7 @@ def summary(result: StereoResult) -> dict:
     """JSON-ready statistics of one result."""
     return {
         "depth_mm": depth_statistics(result.depth),
+        "mean_confidence": None if result.confidence is None else round(float(result.confidence.mean()), 4),
         "timings_ms": {k: round(v, 3) for k, v in result.timings.items()},
         "providers": list(result.providers),
         "warnings": list(result.warnings),

@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from export.config import get_config
-from export.export_onnx import (check_graph, checkpoint_metadata, deployed_parameter_count, export_model, parity,
-                                real_pair)
+from export.export_onnx import (PARITY_CONFIDENCE_MAX, check_graph, checkpoint_metadata, deployed_parameter_count,
+                                export_model, parity, real_pair)
+from export.regression import CONFIDENCE_DEFINITION
 from export.rresm import RRESM
 from export.train import file_sha256, load_checkpoint
 
@@ -58,6 +59,35 @@ def test_operators_and_contract(exported):
         dims = inputs[name].shape.dim
         assert inputs[name].elem_type == onnx.TensorProto.FLOAT
         assert dims[1].dim_value == 3 and all(dims[i].dim_param for i in (0, 2, 3))
+    outputs = {o.name: o.type.tensor_type for o in graph.graph.output}
+    assert list(outputs) == ["disparity", "confidence"]
+    for name, tensor in outputs.items():
+        dims = tensor.shape.dim
+        assert tensor.elem_type == onnx.TensorProto.FLOAT
+        assert len(dims) == 4 and dims[1].dim_value in (0, 1) and all(dims[i].dim_param for i in (0, 2, 3))
+
+
+def test_checker_rejects_a_graph_without_the_confidence(exported):
+    _, path, _, _ = exported
+    graph = onnx.load(str(path))
+    del graph.graph.output[1]
+    with pytest.raises(ValueError, match="contract"):
+        check_graph(graph)
+
+
+def test_confidence_output_is_the_models(exported):
+    """The graph's confidence equals PyTorch's (parity's bound) and lies in [0, 1]."""
+    model, path, _, _ = exported
+    import onnxruntime as ort
+
+    rng = np.random.default_rng(2)
+    left, right = (rng.random((1, 3, 96, 160), dtype=np.float32) for _ in range(2))
+    _, confidence = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(
+        None, {"left": left, "right": right})
+    with torch.no_grad():
+        ref = model.forward_with_confidence(torch.from_numpy(left), torch.from_numpy(right))[1].numpy()
+    assert np.abs(confidence - ref).max() <= PARITY_CONFIDENCE_MAX
+    assert confidence.min() >= 0 and confidence.max() <= 1
 
 
 def test_metadata(exported):
@@ -68,6 +98,7 @@ def test_metadata(exported):
     assert meta["source_checkpoint_sha256"] == file_sha256(ckpt_path)
     assert meta["training_data"] == "none" and meta["model_version"] == "0.0.test"
     assert json.loads(meta["config_json"])["groups"] == 8
+    assert meta["confidence_definition"] == CONFIDENCE_DEFINITION
 
 
 def test_no_dead_weights(exported):

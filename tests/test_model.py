@@ -142,7 +142,12 @@ def test_forward_shapes_train_and_eval(name):
     model.eval()
     with torch.no_grad():
         out = model(left, right)
+        disparity, confidence = model.forward_with_confidence(left, right)
     assert out.shape == (1, 1, 64, 96) and (out >= 0).all() and (out <= 192).all()
+    assert torch.equal(disparity, out)  # the confidence leaves the disparity's computation as it was
+    assert confidence.shape == (1, 1, 64, 96) and confidence.min() >= 0 and confidence.max() <= 1
+    with pytest.raises(RuntimeError):
+        model.train().forward_with_confidence(left, right)
 
 
 def test_frozen_encoder_gets_no_gradient():
