@@ -13,7 +13,8 @@ from .aggregation import convbn3d
 # "full" mode. Measured on the shipped checkpoint against +-4 px, the normalised entropy and the peak probability
 # (mean AUSE, synthetic held-out pairs 900000-9 / the 4 shared real GT frames): +-8 px 0.183 / 0.599 px, +-4 px
 # 0.210 / 0.659, entropy 0.241 / 0.750, peak 0.272 / 0.833; on pairs 900010-19: +-8 px 0.230, +-12 px 0.271, the
-# distribution's standard deviation 0.281 (real: 0.620, 0.706).
+# distribution's standard deviation 0.281 (real: 0.620, 0.706); on 900020-31 the mean of the +-4 and +-8 px masses
+# 0.267 against 0.277 (real 0.648 against 0.599).
 CONFIDENCE_RADIUS_PX = 8.0
 QUARTER_PLANE_PX = 4.0  # the cost volume has max_disparity / 4 planes (rresm.py): 4 px apart
 CONFIDENCE_DEFINITION = (

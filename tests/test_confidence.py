@@ -166,6 +166,18 @@ def test_session_reads_both_outputs_and_old_graphs(tmp_path, constant_model):
     np.testing.assert_array_equal(new.run(x, x), out.disparity)
 
 
+def test_openvino_session_reads_both_outputs_and_old_graphs(tmp_path, constant_model):
+    pytest.importorskip("openvino", reason="OpenVINO is not installed (the dev extra installs it)")
+    from rresm_infer.openvino_session import OpenVINOSession
+
+    new = OpenVINOSession(confidence_model(tmp_path / "c.onnx", c=10.0))
+    x = np.random.default_rng(0).random((1, 3, 32, 64), dtype=np.float32)
+    out = new.run_outputs(x, x)
+    np.testing.assert_allclose(out.confidence, x[:, 1:2], rtol=1e-6)
+    np.testing.assert_allclose(out.disparity, 10.0)
+    assert OpenVINOSession(constant_model).run_outputs(x, x).confidence is None
+
+
 def test_estimator_confidence_and_valid(tmp_path, constant_model):
     left, right = green_ramp_pair()
     path = confidence_model(tmp_path / "c.onnx", c=10.0)
