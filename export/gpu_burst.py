@@ -116,6 +116,13 @@ def assemble(folder: str | Path, out: str | Path | None = None) -> dict:
     return ckpt
 
 
+def _worker_init(_worker_id: int) -> None:
+    """One OpenCV thread per render worker: 14 workers x OpenCV's default pool would oversubscribe the cores."""
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
@@ -188,6 +195,7 @@ def _run(args: argparse.Namespace, keep: dict | None, t_start: float, device: to
         train_set, batch_size=args.batch, shuffle=True, num_workers=args.workers, drop_last=True,
         generator=torch.Generator().manual_seed(args.seed + start_step), persistent_workers=args.workers > 0,
         pin_memory=device.type == "cuda", prefetch_factor=4 if args.workers > 0 else None,
+        worker_init_fn=_worker_init if args.workers > 0 else None,
     )
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
