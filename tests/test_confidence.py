@@ -164,6 +164,9 @@ def test_session_reads_both_outputs_and_old_graphs(tmp_path, constant_model):
     np.testing.assert_array_equal(out.confidence, x[:, 1:2])
     assert new.has_confidence and not old.has_confidence and old.run_outputs(x, x).confidence is None
     np.testing.assert_array_equal(new.run(x, x), out.disparity)
+    bound = StereoSession(tmp_path / "c.onnx", providers="cpu", io_binding=True).run_outputs(x, x)  # the GPU path
+    np.testing.assert_array_equal(bound.confidence, out.confidence)
+    np.testing.assert_array_equal(bound.disparity, out.disparity)
 
 
 def test_openvino_session_reads_both_outputs_and_old_graphs(tmp_path, constant_model):
