@@ -196,6 +196,9 @@ def _run(args: argparse.Namespace, keep: dict | None, t_start: float, device: to
         generator=torch.Generator().manual_seed(args.seed + start_step), persistent_workers=args.workers > 0,
         pin_memory=device.type == "cuda", prefetch_factor=4 if args.workers > 0 else None,
         worker_init_fn=_worker_init if args.workers > 0 else None,
+        # Spawned, not forked: a worker forked from a process whose OpenMP or CUDA threads already ran can deadlock
+        # (seen in the test suite: a forked worker waiting on a futex for good).
+        multiprocessing_context="spawn" if args.workers > 0 else None,
     )
     out = args.out
     out.mkdir(parents=True, exist_ok=True)

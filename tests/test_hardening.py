@@ -58,31 +58,42 @@ def declared_png(width: int, height: int, idat: bytes) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + png_chunk(b"IHDR", header) + png_chunk(b"IDAT", idat) + png_chunk(b"IEND", b"")
 
 
+def _peak_rss_mb(pid: int, argv: list[str]) -> float | None:
+    """VmHWM (MB) of ``pid`` once it runs ``argv``, None before its exec or after it ended. Read from /proc rather
+    than wait4's ru_maxrss: that counts the forking test process's own resident memory (900 MB after the export
+    tests), which the kernel carries into the child's maximum at exec."""
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            if f.read().split(b"\0")[:len(argv)] != [a.encode() for a in argv]:
+                return None
+        with open(f"/proc/{pid}/status", encoding="ascii") as f:
+            return next(int(line.split()[1]) / 1024 for line in f if line.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        return None
+
+
 def cli(*args, timeout: float = 60, script: str | None = None) -> subprocess.CompletedProcess:
     """The real command; ``script`` runs instead of ``-m rresm_infer`` (to inject a fault), with the same argv.
 
-    The child is reaped with wait4, so ``peak_rss_mb`` on the result is that run's own peak, not the largest of all
-    the test session's children.
+    ``peak_rss_mb`` on the result is that run's own peak resident memory, polled from /proc every 5 ms.
     """
     head = [sys.executable, "-c", script] if script else [sys.executable, "-m", "rresm_infer"]
     argv = [*head, *map(str, args)]
+    peak = 0.0
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
         proc = subprocess.Popen(argv, stdout=out, stderr=err, text=True)
         deadline = time.monotonic() + timeout
-        while True:
-            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-            if pid:
-                break
+        while proc.poll() is None:
+            peak = max(peak, _peak_rss_mb(proc.pid, argv) or 0.0)
             if time.monotonic() > deadline:
                 proc.kill()
-                os.wait4(proc.pid, 0)
+                proc.wait()
                 raise subprocess.TimeoutExpired(argv, timeout)
             time.sleep(0.005)
-        proc.returncode = os.waitstatus_to_exitcode(status)  # reaped here, so Popen must not wait again
         out.seek(0)
         err.seek(0)
         res = subprocess.CompletedProcess(argv, proc.returncode, out.read(), err.read())
-    res.peak_rss_mb = usage.ru_maxrss / 1024  # type: ignore[attr-defined]
+    res.peak_rss_mb = peak  # type: ignore[attr-defined]
     return res
 
 
