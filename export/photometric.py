@@ -67,7 +67,7 @@ class PhotometricRefinement(nn.Module):
         floor: added to the scaled spread (cost units: grey levels in [0, 1]) so that a flat cost gives even weights.
     """
 
-    def __init__(self, radius: int = 4, window: int = 11, temperature: float = 0.15, floor: float = 1e-4) -> None:
+    def __init__(self, radius: int = 4, window: int = 11, temperature: float = 0.2, floor: float = 1e-4) -> None:
         super().__init__()
         if radius < 1:
             raise ValueError("the refinement needs at least three offsets (radius >= 1)")

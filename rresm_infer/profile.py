@@ -17,22 +17,26 @@ from pathlib import Path
 
 import numpy as np
 
+# Node-name prefixes of each part, after an optional "/model" (graphs traced through RRESM.forward have it, those
+# traced through forward_with_confidence do not).
 PARTS = (
     ("mca/mamba2", "/mca"),
-    ("regression", "/model/head"),
-    ("hfdo", "/model/hfdo/"),
-    ("3-D hourglass", "/model/aggregation/"),
-    ("feature net", "/model/feature/"),
+    ("regression", "/head"),
+    ("hfdo", "/hfdo/"),
+    ("photometric refinement", "/refine/"),
+    ("3-D hourglass", "/aggregation/"),
+    ("feature net", "/feature/"),
 )
 
 
 def part_of(node: str, op: str) -> str:
+    name = node[len("/model"):] if node.startswith("/model/") else node
     for part, key in PARTS:
-        if key in node:
+        if key == "/mca" and key in name or name.startswith(key):
             return part
     if op in ("ReorderInput", "ReorderOutput"):
         return "layout"
-    if node.startswith("/model/") and node.count("/") == 2:
+    if name.startswith("/") and name.count("/") == 1:  # ops of RRESM.forward itself: the correlation loop
         return "cost volume"
     return "other"
 

@@ -52,9 +52,11 @@ CALIBRATIONS: dict[str, tuple[str, dict]] = {
 # 1/4 and 1/8 stages and its decoder (whose output is what the correlation multiplies); quantising them is most of
 # the int8 graph's disparity change on the real pairs (per-part study in the README), keeping them float costs the
 # least time of the parts that matter.
+# The fragments start at the network's own modules: graphs traced through RRESM.forward name them /model/feature/...,
+# those traced through forward_with_confidence (two outputs) /feature/...; a fragment matches both.
 KEEP_FLOAT_PRESETS: dict[str, tuple[str, ...]] = {
-    "high-res-features": ("/model/feature/encoder/conv_stem", "/model/feature/encoder/blocks.0",
-                          "/model/feature/encoder/blocks.1", "/model/feature/up", "/model/feature/out_proj"),
+    "high-res-features": ("/feature/encoder/conv_stem", "/feature/encoder/blocks.0", "/feature/encoder/blocks.1",
+                          "/feature/up", "/feature/out_proj"),
 }
 
 

@@ -83,7 +83,7 @@ def test_refinement_matches_the_float64_definition():
     module = PhotometricRefinement(radius=2, window=5).double()
     with torch.no_grad():
         got = module(torch.from_numpy(left)[None], torch.from_numpy(right)[None], torch.from_numpy(disparity)[None, None])
-    want = refine_reference(left, right, disparity, 2, 5, 0.15, 1e-4)
+    want = refine_reference(left, right, disparity, 2, 5, 0.2, 1e-4)
     np.testing.assert_allclose(got[0, 0].numpy(), want, atol=1e-9, rtol=0)
     assert np.abs(want - disparity).max() > 0.5  # the refinement moved something
 
