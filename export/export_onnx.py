@@ -7,7 +7,8 @@ The graph's contract, which the runtime relies on:
   outputs ``disparity``: float32 [N, 1, H, W], pixels, left view, at input resolution;
           ``confidence``: float32 [N, 1, H, W] in [0, 1], the same grid (export/regression.py's DisparityHead.confidence)
   ``metadata_props``: model_name, model_version, config, config_json, max_disparity, pad_multiple, input_color_order,
-  input_range, source_checkpoint_sha256, training_data, training_steps, confidence_definition, graph_rewrites
+  input_range, source_checkpoint_sha256, training_data, training_steps, min_network_side, confidence_definition,
+  graph_rewrites
 Only the standard ONNX domain, no Loop / Scan / If, opset 17. The traced graph goes through
 ``rresm_infer.optimize`` before it is written (ConvTranspose3d as a sub-pixel Conv, the 16 -> 1 head conv as tap
 convolutions: onnxruntime's CPU provider ran the plain trace 1.1-1.2x slower), so ``--verify`` checks the graph that
@@ -36,6 +37,10 @@ OPSET = 17
 # a pixel's matching cost is nearly flat and can multiply them by 10-100 on a few pixels, so parity bounds 99 % of
 # the pixels at 1e-3 px and every pixel at 0.05 px.
 PARITY_P99_PX, PARITY_MAX_PX = 1e-3, 0.05
+# The runtime enlarges input images whose shorter side is under this (metadata min_network_side, at most 4x): the
+# networks here are trained on disparities of ~3-200 px at 224 x 448 crops and measured far more exact on small
+# cameras' pairs once enlarged (synthetic held-out at 160 x 128: EPE 2.9 -> 0.24 px; docs/accuracy.md).
+RECOMMENDED_MIN_SIDE_PX = 512
 # The confidence is a sum of softmax probabilities, upstream of the refinement: float rounding only.
 PARITY_CONFIDENCE_MAX = 1e-3
 FORBIDDEN_OPS = {"Loop", "Scan", "If"}
@@ -169,6 +174,7 @@ def checkpoint_metadata(ckpt_path: str | Path, ckpt: dict, version: str) -> dict
         "source_checkpoint_sha256": file_sha256(ckpt_path),
         "training_data": str(ckpt.get("training_data", "none (untrained)")),
         "training_steps": str(ckpt.get("step", 0)),
+        "min_network_side": str(RECOMMENDED_MIN_SIDE_PX),
         "confidence_definition": CONFIDENCE_DEFINITION,
     }
 

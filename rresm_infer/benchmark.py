@@ -191,7 +191,8 @@ def build_path(spec: RowSpec, width: int, height: int) -> Callable[[np.ndarray, 
     from .estimator import DepthEstimator
 
     providers = spec.kind if spec.kind.startswith("openvino") else "cpu"
-    est = DepthEstimator(spec.model, calibration, providers=providers, intra_op_threads=spec.threads)
+    # The sizes asked for are what the network runs at: no enlarging of small ones (the model's min_network_side).
+    est = DepthEstimator(spec.model, calibration, providers=providers, intra_op_threads=spec.threads, min_network_side=0)
     if spec.kind == "torch":
         # DepthEstimator has no session argument; swapping its session keeps every other stage the SDK's own.
         est.session = _TorchSession(str(spec.checkpoint), est.session, spec.threads)  # type: ignore[assignment]

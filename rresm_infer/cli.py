@@ -244,8 +244,12 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
 @click.option("--min-confidence", type=click.FloatRange(0, 1), default=None,
               help="Pixels below this network confidence (0..1) are not valid; 0 keeps all. Graphs without a "
                    "confidence output ignore it.  [default: 0.8]")
+@click.option("--min-network-side", type=click.IntRange(min=0), default=None,
+              help="Images whose shorter side (px) is smaller are enlarged to it for the network (at most 4x, before "
+                   "--scale): it is more exact on larger disparities. 0 turns it off.  [default: the model's "
+                   "metadata min_network_side, 512 for the shipped model]")
 def main(left, right, calib, output, model, provider, alpha, scale, focal_px, baseline_mm, as_json,
-         save_rectified, ply, no_alignment_check, stacked, max_pixels, min_confidence) -> None:
+         save_rectified, ply, no_alignment_check, stacked, max_pixels, min_confidence, min_network_side) -> None:
     """Depth in millimetres from a stereo endoscope pair: LEFT RIGHT images, folders of images, or videos.
 
     Folders pair by file name: the same names on both sides, or names that differ only by a left/right word
@@ -268,6 +272,7 @@ def main(left, right, calib, output, model, provider, alpha, scale, focal_px, ba
         model=model, calibration=calib, providers=provider, alpha=alpha, scale=scale,
         focal_px=focal_px, baseline_mm=baseline_mm, alignment_check=not no_alignment_check, max_pixels=max_pixels,
         min_confidence=DEFAULT_MIN_CONFIDENCE if min_confidence is None else min_confidence,
+        min_network_side=min_network_side,
     )
     report = []
     progress = tqdm(pairs, total=total, unit="pair", file=sys.stderr, disable=as_json or total == 1)

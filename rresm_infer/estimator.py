@@ -25,9 +25,9 @@ from .depth import depth_and_valid, image_evidence, points_from_disparity, q_mat
 from .errors import CalibrationError, ImageError, InferenceError
 from .formats import PNG_SCALE
 from .images import DEFAULT_MAX_PIXELS, check_color_order, check_max_pixels, convert_color_order, load_pair
-from .padding import pad_to_multiple, padding_for, resize_disparity, resize_image, scaled_size, unpad
+from .padding import network_size, pad_to_multiple, padding_for, resize_disparity, resize_image, unpad
 from .rectification import MAX_CACHED_RECTIFIERS, StereoRectifier
-from .session import default_model_path, open_session
+from .session import default_model_path, int_metadata, open_session
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +46,8 @@ MIN_NETWORK_SIDE_PX = 256
 # The smallest disparity (input pixels) at which a median depth is still a measurement: at 2 px a 0.25 px error is a
 # 12 % depth error. With max_disparity this bounds the plausible median depth: f*B/max_disparity .. f*B/2.
 MIN_DISPARITY_PX = 2.0
+# Larger than any camera's shorter side: a model asking for more is a broken file, not a recommendation.
+MAX_MIN_NETWORK_SIDE = 8192
 # Depth PNGs store round(mm * 256) in uint16: anything above this is written as 0 (unknown).
 PNG_MAX_DEPTH_MM = 65535 / PNG_SCALE
 # Pixels whose network confidence (graph output ``confidence``, metadata ``confidence_definition``) is below this
@@ -80,6 +82,7 @@ class StereoResult:
     color_order: str = "BGR"
     alignment: AlignmentCheck | None = None  # None when the estimator was built with alignment_check=False
     confidence: np.ndarray | None = None  # float32 in [0, 1] like disparity; None from a graph without that output
+    network_size: tuple[int, int] | None = None  # (width, height) the network ran at, after scale and enlarging
     _rectifier: StereoRectifier | None = field(default=None, repr=False)
 
     def depth_original(self) -> np.ndarray | None:
@@ -129,6 +132,11 @@ class DepthEstimator:
 
     ``min_confidence`` (default ``DEFAULT_MIN_CONFIDENCE``, in [0, 1]; 0 keeps every pixel): ``valid`` also needs the
     network's confidence at least this, where the graph has a confidence output.
+
+    ``min_network_side`` (px; None: the model's metadata ``min_network_side``, 0 where it has none; 0 turns it off):
+    input images whose shorter side is smaller are enlarged to it (at most 4x, before ``scale``) for the network,
+    and its disparity is brought back down, because the network is more exact on larger disparities than a small
+    camera gives it; ``result.network_size`` says what it ran at.
     """
 
     def __init__(
@@ -151,7 +159,11 @@ class DepthEstimator:
         io_binding: bool | None = None,
         max_pixels: int = DEFAULT_MAX_PIXELS,
         min_confidence: float = DEFAULT_MIN_CONFIDENCE,
+        min_network_side: int | None = None,
     ) -> None:
+        if min_network_side is not None and (isinstance(min_network_side, bool) or min_network_side < 0
+                                             or not isinstance(min_network_side, (int, np.integer))):
+            raise ValueError(f"min_network_side must be a non-negative integer or None, got {min_network_side!r}")
         if not (0.0 <= min_confidence <= 1.0):  # also refuses NaN
             raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence}")
         self.min_confidence = float(min_confidence)
@@ -178,6 +190,7 @@ class DepthEstimator:
             self.model_path, providers=providers, intra_op_threads=intra_op_threads,
             trt_fp16_enable=trt_fp16_enable, trt_engine_cache_path=trt_engine_cache_path, io_binding=io_binding,
         )
+        self.min_network_side = model_min_side(self.session) if min_network_side is None else int(min_network_side)
         self._rectifiers: OrderedDict[tuple[int, int], StereoRectifier] = OrderedDict()  # LRU, bounded
         self._lock = threading.Lock()
         if warmup or warmup_size is not None:
@@ -225,7 +238,7 @@ class DepthEstimator:
                                  f"{calib_size[0]}x{calib_size[1]}")
         if calib is not None:
             self.rectifier((w, h))
-        nw, nh = scaled_size(w, h, self.scale)
+        nw, nh = self.network_size(w, h)
         pad = padding_for(nh, nw, self.session.pad_multiple)
         self.session.warmup(nh + pad.bottom, nw + pad.right)  # the padded size predict will feed
 
@@ -239,7 +252,8 @@ class DepthEstimator:
                 f"images are {w}x{h} but the calibration {self.calibration.source} is for {cw}x{ch}",
                 left if not isinstance(left, np.ndarray) else None,
             )
-        warnings = _input_warnings(left_img, right_img, scaled_size(w, h, self.scale), self.scale)
+        net_size = self.network_size(w, h)
+        warnings = _input_warnings(left_img, right_img, net_size, self.scale)
 
         t0 = time.perf_counter()
         rect: StereoRectifier | None = None
@@ -261,7 +275,6 @@ class DepthEstimator:
             timings["alignment"] = (t1b - t1) * 1e3
             t1 = t1b
 
-        net_size = scaled_size(w, h, self.scale)
         batch_l, pad = pad_to_multiple(self._to_network(left_r, net_size), self.session.pad_multiple)
         batch_r, _ = pad_to_multiple(self._to_network(right_r, net_size), self.session.pad_multiple)
         t2 = time.perf_counter()
@@ -305,8 +318,13 @@ class DepthEstimator:
             color_order=self.color_order,
             alignment=alignment,
             confidence=_frozen(confidence),
+            network_size=net_size,
             _rectifier=rect,
         )
+
+    def network_size(self, width: int, height: int) -> tuple[int, int]:
+        """(width, height) the network runs at for input images of ``width`` x ``height``."""
+        return network_size(width, height, self.scale, self.min_network_side)
 
     def _finite(self, net_map: np.ndarray, what: str) -> np.ndarray:
         """The network's map, or an InferenceError naming the model where any value is NaN or infinite."""
@@ -330,6 +348,14 @@ class DepthEstimator:
         """uint8 H x W x 3 (estimator order) -> float32 1 x 3 x h x w RGB in [0, 1]."""
         rgb = convert_color_order(resize_image(image, size), self.color_order, "RGB")
         return (np.transpose(rgb, (2, 0, 1))[None].astype(np.float32)) / np.float32(255.0)
+
+
+def model_min_side(session) -> int:
+    """The shorter side (px) the model asks its inputs to be enlarged to (metadata ``min_network_side``), 0 if none."""
+    metadata = getattr(session, "metadata", {})  # the benchmark's PyTorch stand-in has none
+    if "min_network_side" not in metadata:
+        return 0
+    return int_metadata(metadata, "min_network_side", session.path, MAX_MIN_NETWORK_SIDE)
 
 
 def _run_network(session, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:

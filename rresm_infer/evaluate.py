@@ -35,7 +35,8 @@ from .baseline import SGBMConfig, sgbm_disparity, sgbm_with_confidence
 from .cli import PROVIDERS, OneLineErrors, check_alpha
 from .depth import depth_from_disparity, valid_disparity
 from .errors import ImageError, InferenceError, RRESMError
-from .formats import DISPARITY_SUFFIXES, IMAGE_SUFFIXES, atomic_write, list_folder_pairs, read_disparity, read_uint16_png
+from .formats import (DISPARITY_SUFFIXES, IMAGE_SUFFIXES, PNG_SCALE, atomic_write, list_folder_pairs, read_disparity,
+                      read_uint16_png)
 from .images import load_image
 from .metrics import (DEFAULT_MAX_DISPARITY, DisparityMetrics, band_epe, boundary_mask, depth_coverage, depth_mae,
                       disparity_metrics, disparity_report, scared_mae, sparsification)
@@ -331,12 +332,12 @@ def sgbm_predictors(config: SGBMConfig = SGBMConfig()) -> dict[str, Predictor]:
     }
 
 
-def model_predictor(model: Path, providers: str = "auto") -> Predictor:
+def model_predictor(model: Path, providers: str = "auto", min_network_side: int | None = None) -> Predictor:
     """The RRESM model through the runtime's estimator, on already rectified pairs (no calibration): its disparity
     and, where the graph has one, its confidence."""
     from .estimator import DepthEstimator  # imported here: SGBM-only use needs no onnxruntime session stack
 
-    estimator = DepthEstimator(model=model, calibration=None, providers=providers)
+    estimator = DepthEstimator(model=model, calibration=None, providers=providers, min_network_side=min_network_side)
 
     def predict(left: np.ndarray, right: np.ndarray) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         result = estimator.predict(left, right)
@@ -407,11 +408,12 @@ def find_keyframes(data: Path) -> list[KeyframeFiles]:
     return keyframes
 
 
-def read_gt_depth(path: Path) -> np.ndarray:
+def read_gt_depth(path: Path, png_scale: float = PNG_SCALE) -> np.ndarray:
     """GT Z (float32 mm, NaN unknown) from a SCARED 3-D image (HxWx3 float TIFF of X Y Z mm; NaN or 0 unknown) or a
-    uint16 PNG of Z x 256 (0 unknown)."""
+    uint16 PNG of Z x ``png_scale`` (0 unknown): 256 is the toolkit library's default, 128 what its keyframe script
+    writes (read at 256, a 100 mm PNG of that script would score as 50 mm)."""
     if path.suffix.lower() == ".png":
-        return read_uint16_png(path)
+        return read_uint16_png(path, png_scale)
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None or raw.ndim != 3 or raw.shape[2] != 3 or raw.dtype.kind != "f":
         raise ImageError("expected an HxWx3 float TIFF of 3-D points (X Y Z mm)", path)
@@ -421,10 +423,10 @@ def read_gt_depth(path: Path) -> np.ndarray:
     return z
 
 
-def load_keyframe(files: KeyframeFiles) -> KeyframeSample:
+def load_keyframe(files: KeyframeFiles, png_scale: float = PNG_SCALE) -> KeyframeSample:
     """Read a keyframe's raw pair (BGR uint8) and GT depth, checking that their sizes agree."""
     left, right = load_image(files.folder / SCARED_LEFT), load_image(files.folder / SCARED_RIGHT)
-    gt = read_gt_depth(files.gt)
+    gt = read_gt_depth(files.gt, png_scale)
     height, width = left.shape[:2]
     for path, shape in ((files.folder / SCARED_RIGHT, right.shape[:2]), (files.gt, gt.shape)):
         if shape != (height, width):
@@ -543,10 +545,16 @@ class _EvalCommand(OneLineErrors):
 @click.option("--scale", "scales", type=click.FloatRange(min=0.05, max=4.0), multiple=True, default=(1.0,),
               show_default=True, help="Input scale of disparity sets, repeatable (--scale 1 --scale 0.5): each pair "
               "resized before matching and scored in the resized pixels; summary keys model@0.5 and so on.")
+@click.option("--min-network-side", type=click.IntRange(min=0), default=None,
+              help="As rresm-infer's: enlarge smaller images to this shorter side for the network (0: off; default: "
+                   "the model's metadata).")
+@click.option("--depth-png-scale", type=click.Choice(["256", "128"]), default="256", show_default=True,
+              help="SCARED GT depth PNGs hold mm x this: 256 (the toolkit library), 128 (its keyframe script).")
 # The option's first spelling; kept so that old scripts run, hidden so that one name is documented.
 @click.option("--providers", "providers_alias", type=click.Choice(PROVIDERS), default=None, hidden=True)
 def main(data: tuple[Path, ...], model: Path, max_disparity: float, limit: int | None, out: Path, alpha: float,
-         provider: str, scales: tuple[float, ...], providers_alias: str | None) -> None:
+         provider: str, scales: tuple[float, ...], min_network_side: int | None, depth_png_scale: str,
+         providers_alias: str | None) -> None:
     """Evaluate the RRESM model and StereoSGBM (holes filled, and raw) on DATA, in the same run.
 
     DATA (one or more folders; several: disparity sets only): rectified pairs with GT disparity (left/ right/
@@ -557,21 +565,24 @@ def main(data: tuple[Path, ...], model: Path, max_disparity: float, limit: int |
     left_depth_map.tiff or .png), rectified, matched and scored as depth in mm on the original left grid. Writes
     OUT/per_pair.csv and OUT/summary.json; exit status 2 on bad input."""
     provider = providers_alias or provider
+    depth_png_scale = float(depth_png_scale)
     sgbm_config = SGBMConfig()
     # Bad data fails here or in select_pairs, before the model loads. Several DATA folders: disparity sets only.
     keyframes = find_keyframes(data[0])[:limit] if len(data) == 1 else []
     if keyframes:
-        samples = (load_keyframe(k) for k in tqdm(keyframes, desc="keyframes", unit="keyframe", disable=None))
+        samples = (load_keyframe(k, depth_png_scale)
+                   for k in tqdm(keyframes, desc="keyframes", unit="keyframe", disable=None))
         rows = evaluate_keyframes(samples, keyframe_predictors(model, provider, alpha, sgbm_config))
         summary, columns = summarize_keyframes(rows), DEPTH_COLUMNS
-        settings: dict[str, object] = {"kind": "scared", "alpha": alpha}
+        settings: dict[str, object] = {"kind": "scared", "alpha": alpha, "depth_png_scale": depth_png_scale}
     else:
         pairs = [p for folder in data for p in select_pairs(folder)][:limit]
-        predictors = {"model": model_predictor(model, provider), **sgbm_predictors(sgbm_config)}
+        predictors = {"model": model_predictor(model, provider, min_network_side), **sgbm_predictors(sgbm_config)}
         samples_d = (load_sample(p) for p in tqdm(pairs, desc="pairs", unit="pair", disable=None))
         rows = evaluate_pairs(samples_d, predictors, max_disparity, scales)
         summary, columns = summarize(rows), DISPARITY_COLUMNS
-        settings = {"kind": "disparity", "max_disparity": max_disparity, "scales": list(scales)}
+        settings = {"kind": "disparity", "max_disparity": max_disparity, "scales": list(scales),
+                    "min_network_side": min_network_side}
     write_results(out, rows, {"data": [str(d) for d in data], "model": str(model), **settings, "sgbm": asdict(sgbm_config),
                               "methods": summary})
     click.echo(format_table(summary, columns))

@@ -46,21 +46,40 @@ def scaled_size(width: int, height: int, scale: float) -> tuple[int, int]:
     return max(1, int(round(width * scale))), max(1, int(round(height * scale)))
 
 
+# The most a small input is enlarged for the network (network_size).
+MAX_UPSCALE = 4.0
+
+
+def network_size(width: int, height: int, scale: float, min_side: int = 0) -> tuple[int, int]:
+    """(width, height) the network runs at: an input image whose shorter side is under ``min_side`` (0: never) is
+    enlarged to reach it, at most MAX_UPSCALE times, and then scaled by ``scale``. A small camera gets the network's
+    best; an explicit ``scale`` below 1 (a request for speed) still shrinks from there."""
+    if not (0 < scale <= 1):
+        raise ValueError(f"scale must be in (0, 1], got {scale}")
+    factor = 1.0
+    if min_side > 0 and min(width, height) < min_side:
+        factor = min(min_side / min(width, height), MAX_UPSCALE)
+    return max(1, int(round(width * factor * scale))), max(1, int(round(height * factor * scale)))
+
+
 def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Resize an H x W (x C) image to (width, height); INTER_AREA because it is the alias-free way down."""
+    """Resize an H x W (x C) image to (width, height): INTER_AREA down (the alias-free way), INTER_CUBIC up."""
     if (image.shape[1], image.shape[0]) == tuple(size):
         return image
-    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    shrink = size[0] * size[1] < image.shape[0] * image.shape[1]
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_CUBIC)
 
 
 def resize_disparity(disparity: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Resize an H x W disparity map to (width, height), multiplying values by the width ratio.
 
-    Disparity is a horizontal distance in pixels, so it scales with the width. Bilinear, as stereo networks
+    Disparity is a horizontal distance in pixels, so it scales with the width. Bilinear up, as stereo networks
     themselves upsample their disparity.
     """
     h, w = disparity.shape
     if (w, h) == tuple(size):
         return disparity
-    out = cv2.resize(disparity.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
+    # Down from an enlarged network input: area averaging, not bilinear's sampling of every other pixel.
+    interpolation = cv2.INTER_AREA if size[0] * size[1] < w * h else cv2.INTER_LINEAR
+    out = cv2.resize(disparity.astype(np.float32), size, interpolation=interpolation)
     return out * np.float32(size[0] / w)

@@ -4,6 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import make_model
 from rresm_infer import DepthEstimator, StereoResult
 from rresm_infer.errors import CalibrationError, ImageError, InferenceError, ModelError
 from rresm_infer.rectification import StereoRectifier
@@ -297,3 +298,22 @@ def test_depth_original_reproduces_scared_ground_truth(shared_data):
     err = np.abs(back[both] - gt[both])
     # Exact up to float32 and nearest-pixel rounding; skipping the R1 rotation of Z would give ~0.15 mm.
     assert np.median(err) < 0.005 and np.percentile(err, 90) < 0.01
+
+
+def test_small_images_are_enlarged_to_the_models_min_network_side(tmp_path):
+    """A 64 x 48 pair with a model asking for 96 px: the network runs at 128 x 96 and its 10 px come back as 5."""
+    model = make_model(tmp_path / "m.onnx", c=10.0, metadata={"min_network_side": "96"})
+    r = DepthEstimator(model, focal_px=500.0, baseline_mm=4.0).predict(image(0), image(1))
+    assert r.network_size == (128, 96) and r.disparity.shape == (48, 64)
+    np.testing.assert_allclose(r.disparity, 5.0)
+    off = DepthEstimator(model, focal_px=500.0, baseline_mm=4.0, min_network_side=0).predict(image(0), image(1))
+    assert off.network_size == (64, 48)
+    np.testing.assert_allclose(off.disparity, 10.0)
+
+
+def test_models_without_the_key_are_not_enlarged_and_bad_values_are_refused(constant_model, tmp_path):
+    assert DepthEstimator(constant_model).min_network_side == 0
+    with pytest.raises(ValueError):
+        DepthEstimator(constant_model, min_network_side=-1)
+    with pytest.raises(ModelError, match="min_network_side"):
+        DepthEstimator(make_model(tmp_path / "bad.onnx", c=1.0, metadata={"min_network_side": "big"}))

@@ -327,6 +327,13 @@ def test_gt_depth_is_the_z_of_the_3d_image(scared_root):
     assert (png == 20.0).all()
 
 
+def test_toolkit_keyframe_pngs_at_mm_x_128(tmp_path):
+    """The SCARED toolkit's keyframe script writes mm x 128: 100 mm is 12800, which x 256 would read as 50 mm."""
+    write_uint16_png(tmp_path / "d.png", np.full((4, 6), 100.0, np.float32), scale=128)
+    assert (read_gt_depth(tmp_path / "d.png", 128) == 100.0).all()
+    assert (read_gt_depth(tmp_path / "d.png") == 50.0).all()
+
+
 def test_scared_mae_of_the_toy_model_is_the_hand_computed_one(scared_root, constant_model):
     samples = [load_keyframe(k) for k in find_keyframes(scared_root)]
     rows = evaluate_keyframes(samples, keyframe_predictors(constant_model, "cpu"))

@@ -4,7 +4,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rresm_infer.padding import (
-    Padding, pad_to_multiple, padding_for, resize_disparity, resize_image, scaled_size, unpad,
+    Padding, network_size, pad_to_multiple, padding_for, resize_disparity, resize_image, scaled_size, unpad,
 )
 
 
@@ -54,3 +54,25 @@ def test_resize_disparity_multiplies_by_width_ratio():
     # Only the width ratio counts: disparity is horizontal.
     np.testing.assert_allclose(resize_disparity(d, (15, 4)), 21.0)
     assert resize_disparity(d, (5, 4)) is d
+
+
+def test_network_size_enlarges_small_cameras_only():
+    assert network_size(1280, 1024, 1.0, 512) == (1280, 1024)
+    assert network_size(360, 288, 1.0, 512) == (640, 512)  # the Hamlyn phantom's camera
+    assert network_size(100, 80, 1.0, 512) == (400, 320)  # at most 4x
+    assert network_size(360, 288, 1.0, 0) == (360, 288)  # off
+    # An explicit scale is a request for speed: it shrinks from the (possibly enlarged) size.
+    assert network_size(640, 512, 0.25, 512) == (160, 128)
+    assert network_size(320, 256, 0.5, 512) == (320, 256)
+    with pytest.raises(ValueError):
+        network_size(10, 10, 1.5, 512)
+
+
+def test_enlarged_image_is_cubic_and_its_disparity_comes_back_by_area():
+    img = np.zeros((4, 4), np.uint8)
+    img[:, 2:] = 200
+    big = resize_image(img, (8, 8))
+    assert big.shape == (8, 8) and 0 < big[0, 3] < 200  # interpolated, not replicated blocks
+    d = np.tile(np.array([10, 10, 10, 20], np.float32), (8, 2))  # 8 x 8, a 4-column period
+    small = resize_disparity(d, (2, 2))
+    np.testing.assert_allclose(small, 12.5 * 2 / 8)  # the mean of each 4 x 4 block, times the width ratio
