@@ -39,6 +39,10 @@ CHOICES = {
             "refined map).",
     "pad_multiple": "32 (the encoder's stride); the release asks for multiples of 64.",
     "lr": "1e-3 constant (release); the paper says 1e-4.",
+    "photometric_refinement": "beyond both: after HFDO a fixed full-resolution refinement (export/photometric.py): "
+                              "11x11 zero-mean SAD of the grey views at integer offsets -5..5 around d, the "
+                              "softmax-weighted mean of the per-offset parabola vertices; eval mode only, no weights.",
+    "training_disparities": "beyond both: focal lengths 130-1035 px in the synthetic data (disparities from ~3 px).",
 }
 
 

@@ -198,7 +198,7 @@ def test_the_sample_itself_is_not_warned(sample_normal):
 
 def test_swapped_sample_is_warned(sample_estimator, tmp_path):
     r = sample_estimator.predict(SAMPLE / "right.png", SAMPLE / "left.png")
-    assert median(r) < 30  # measured 23.4 mm: wrong by a factor 3.5, and 70 % valid
+    assert abs(median(r) - 83.5) > 20  # wrong: 23.4 mm with the 2026-12-14 model, 118 mm with the 2026-12-16 one
     assert r.alignment.swapped is True and r.alignment.negative_dx_fraction > 0.9 and r.alignment.median_dx_px < -20
     assert any("left and right look swapped" in w for w in r.warnings)
     proc = command(SAMPLE / "right.png", SAMPLE / "left.png", "--calib", SAMPLE_CALIB, "-o", tmp_path)
@@ -215,7 +215,9 @@ def test_same_image_twice_is_warned(sample_estimator):
 def test_scale_below_what_the_network_handles_is_warned(tmp_path):
     r = DepthEstimator(calibration=SAMPLE_CALIB, providers="cpu", scale=0.25).predict(
         SAMPLE / "left.png", SAMPLE / "right.png")
-    assert median(r) < 60  # measured 45 mm against ~82 mm
+    # 45 mm against ~83 with the 2026-12-14 model; the 2026-12-16 one (trained on disparities from ~3 px) gets
+    # 82.6 mm here, but the warning stays: the sample's fine structure is below the network's 1/4-resolution grid.
+    assert r.network_size == (160, 128)
     (w,) = [w for w in r.warnings if "the network runs at" in w]
     assert "160x128 px (scale 0.25 of 640x512)" in w and "use a larger scale" in w
     proc = command(SAMPLE / "left.png", SAMPLE / "right.png", "--calib", SAMPLE_CALIB, "--scale", 0.25,
@@ -233,7 +235,7 @@ def test_black_vignette_is_not_valid(sample_estimator):
         img[border] = 3  # the sensor's dark noise floor, not exact zero
     r = sample_estimator.predict(left, right)
     assert border.mean() > 0.4 and not r.valid[border].any()
-    assert r.valid[~border].mean() > 0.85
+    assert r.valid[~border].mean() > 0.8  # 0.85 (the 2026-12-16 model); without the border 0.90
     assert not any("identical" in w or "swapped" in w for w in r.warnings)
     assert not image_evidence(np.full((2, 2, 3), DARK_LEVEL, np.uint8)).any()
     assert not image_evidence(np.array([[[250, 251, 255]]], np.uint8)).any()
