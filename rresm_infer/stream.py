@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from .errors import ImageError
+from .formats import require_regular_file
 
 STACKINGS = ("vertical", "horizontal")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".wmv")
@@ -23,8 +24,7 @@ def is_video(path: str | Path) -> bool:
 
 @contextmanager
 def _open(path: Path) -> Iterator[cv2.VideoCapture]:
-    if not path.is_file():
-        raise ImageError("video file not found", path)
+    require_regular_file(path, ImageError, "video")  # a FIFO or /dev/zero named v.mp4: said so, never opened
     cap = cv2.VideoCapture(str(path))
     try:
         if not cap.isOpened():

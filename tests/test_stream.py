@@ -62,3 +62,14 @@ def test_errors(tmp_path):
         split_stacked(np.zeros((5, 4, 3), np.uint8), "vertical")
     with pytest.raises(ValueError):
         list(iter_stereo_video(tmp_path / "x.avi"))
+
+
+def test_a_fifo_named_like_a_video_is_named_as_what_it_is(tmp_path):
+    import os
+
+    fifo = tmp_path / "v.mp4"
+    os.mkfifo(fifo)
+    with pytest.raises(ImageError, match="video is a FIFO"):
+        list(iter_stereo_video(fifo, stacked="vertical"))
+    with pytest.raises(ImageError, match="video file not found"):
+        list(iter_stereo_video(tmp_path / "missing.mp4", stacked="vertical"))
