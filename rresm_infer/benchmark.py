@@ -425,7 +425,11 @@ def _size(text: str) -> tuple[tuple[int, int], ...]:
         raise click.BadParameter(f"sizes are HxW[,HxW...], got {text!r}") from None
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]}, help=__doc__)
+# click re-wraps every paragraph of a help text; "\b" before one keeps its lines (the usage and the row table).
+_HELP = __doc__.replace("\n    rresm-bench [", "\n\b\n    rresm-bench [").replace("\nPaths (rows)", "\n\b\nPaths (rows)")
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]}, help=_HELP)
 @click.option("--model", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="ONNX model (default: the installed default model, else a random-weight --config graph).")
 @click.option("--checkpoint", type=click.Path(exists=True, dir_okay=False, path_type=Path),

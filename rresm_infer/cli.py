@@ -223,7 +223,9 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
 @click.option("-o", "--output", type=str, default="rresm_out", show_default=True, callback=check_output,
               help="Output folder.")
 @click.option("--model", type=click.Path(path_type=Path), help="ONNX model (default: the installed one).")
-@click.option("--provider", type=click.Choice(PROVIDERS), default="auto", show_default=True)
+@click.option("--provider", type=click.Choice(PROVIDERS), default="auto", show_default=True,
+              help="Where the network runs: auto (CUDA if onnxruntime-gpu sees a GPU, else CPU), cpu, cuda, tensorrt "
+                   "(fp16, engine cache), or OpenVINO's CPU runtime in f32 / bf16 (pip install 'rresm-infer[openvino]').")
 @click.option("--alpha", type=float, default=-1.0, show_default=True, callback=check_alpha,
               help="stereoRectify alpha (-1, or 0..1).")
 @click.option("--scale", type=click.FloatRange(0, 1, min_open=True), default=1.0, show_default=True,

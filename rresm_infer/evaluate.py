@@ -531,7 +531,8 @@ class _EvalCommand(OneLineErrors):
 
 @click.command(cls=_EvalCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("data", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("--model", "model", required=True, type=click.Path(path_type=Path), help="RRESM ONNX model.")
+@click.option("--model", "model", type=click.Path(path_type=Path), default=None,
+              help="RRESM ONNX model (default: the installed one, as rresm-infer).")
 @click.option("--max-disparity", default=DEFAULT_MAX_DISPARITY, show_default=True,
               type=click.FloatRange(min=0, min_open=True),
               help="GT pixels with disparity >= this are not scored (disparity sets).")
@@ -541,7 +542,8 @@ class _EvalCommand(OneLineErrors):
 @click.option("--alpha", type=float, default=-1.0, show_default=True, callback=check_alpha,
               help="stereoRectify alpha for SCARED keyframes (-1, or 0..1), as rresm-infer takes it.")
 @click.option("--provider", type=click.Choice(PROVIDERS), default="auto", show_default=True,
-              help="onnxruntime execution provider.")
+              help="Where the model runs, as rresm-infer's --provider (onnxruntime's providers, or openvino / "
+                   "openvino-bf16).")
 @click.option("--scale", "scales", type=click.FloatRange(min=0.05, max=4.0), multiple=True, default=(1.0,),
               show_default=True, help="Input scale of disparity sets, repeatable (--scale 1 --scale 0.5): each pair "
               "resized before matching and scored in the resized pixels; summary keys model@0.5 and so on.")
@@ -552,7 +554,7 @@ class _EvalCommand(OneLineErrors):
               help="SCARED GT depth PNGs hold mm x this: 256 (the toolkit library), 128 (its keyframe script).")
 # The option's first spelling; kept so that old scripts run, hidden so that one name is documented.
 @click.option("--providers", "providers_alias", type=click.Choice(PROVIDERS), default=None, hidden=True)
-def main(data: tuple[Path, ...], model: Path, max_disparity: float, limit: int | None, out: Path, alpha: float,
+def main(data: tuple[Path, ...], model: Path | None, max_disparity: float, limit: int | None, out: Path, alpha: float,
          provider: str, scales: tuple[float, ...], min_network_side: int | None, depth_png_scale: str,
          providers_alias: str | None) -> None:
     """Evaluate the RRESM model and StereoSGBM (holes filled, and raw) on DATA, in the same run.
@@ -566,6 +568,10 @@ def main(data: tuple[Path, ...], model: Path, max_disparity: float, limit: int |
     OUT/per_pair.csv and OUT/summary.json; exit status 2 on bad input."""
     provider = providers_alias or provider
     depth_png_scale = float(depth_png_scale)
+    if model is None:
+        from .session import default_model_path
+
+        model = default_model_path(provider)
     sgbm_config = SGBMConfig()
     # Bad data fails here or in select_pairs, before the model loads. Several DATA folders: disparity sets only.
     keyframes = find_keyframes(data[0])[:limit] if len(data) == 1 else []

@@ -1,8 +1,8 @@
 """Static int8 (QDQ) quantisation of an RRESM ONNX graph, calibrated on synthetic endoscope pairs.
 
-    python -m rresm_infer.quantize IN.onnx OUT.int8.onnx [--pairs 8] [--size 256x320] [--ops Conv,Relu]
-    python -m rresm_infer.quantize IN.onnx OUT.int8.onnx --compare-only    # the change on the real pairs only
-    python -m rresm_infer.quantize IN.onnx IN.onnx --compare-only --provider openvino-bf16   # a runtime's precision
+    rresm-quantize IN.onnx OUT.int8.onnx [--pairs 8] [--size 256x320] [--ops Conv,Relu]
+    rresm-quantize IN.onnx OUT.int8.onnx --compare-only    # the change on the real pairs only
+    rresm-quantize IN.onnx IN.onnx --compare-only --provider openvino-bf16   # a runtime's precision
 
 IN is the exported float graph: the rewrites of ``rresm_infer.optimize`` (which the export already applied to the
 shipped model: then there is nothing left to rewrite) come first. After writing, it reports the mean |disparity change| (px) of OUT against IN on the real pairs of
@@ -355,7 +355,8 @@ def disparity_change(reference: str | Path, candidate: str | Path, data: Path, p
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="rresm-quantize", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("src")
     p.add_argument("dst")
     p.add_argument("--pairs", type=int, default=8, help="calibration pairs (default 8)")

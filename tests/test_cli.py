@@ -258,3 +258,35 @@ def test_benchmark_flops_use_the_models_pad_multiple(model_factory, monkeypatch,
     model = model_factory(c=10.0, metadata={"pad_multiple": pad_multiple})
     run_benchmark([RowSpec("ort-fp32", "onnx", str(model))], ((40, 52),), repeats=1, warmup=0, memory=False)
     assert sizes == [expected]  # a hard-coded 32 gives (64, 64) for both
+
+
+def test_every_command_names_itself_and_documents_its_options():
+    """Issue 15's small things: usage lines name the installed commands, --provider has help, bench keeps its table."""
+
+    def helptext(*module_args):
+        return subprocess.run([sys.executable, "-m", *module_args, "--help"], capture_output=True, text=True,
+                              check=True).stdout
+
+    assert helptext("rresm_infer.quantize").startswith("usage: rresm-quantize ")
+    bench = helptext("rresm_infer.benchmark")
+    assert "\n    ort-fp32          the model on onnxruntime" in bench  # one row per line, not one paragraph
+    infer = CliRunner().invoke(main, ["--help"]).output
+    assert "Where the network runs" in infer.split("--provider", 1)[1].split("--alpha", 1)[0]
+
+
+def test_rresm_eval_defaults_to_the_installed_model(tmp_path):
+    """Like rresm-infer, rresm-eval needs no --model: the summary names the shipped file."""
+    from rresm_infer.evaluate import main as eval_main
+    from rresm_infer.session import default_model_path
+
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    rng = np.random.default_rng(0)
+    texture = rng.integers(0, 256, (64, 96 + 8, 3), dtype=np.uint8)
+    cv2.imwrite(str(scene / "left.png"), texture[:, 8:])
+    cv2.imwrite(str(scene / "right.png"), texture[:, :-8])
+    cv2.imwrite(str(scene / "disp_left.tif"), np.full((64, 96), 8.0, np.float32))
+    res = CliRunner().invoke(eval_main, [str(scene), "--out", str(tmp_path / "out"), "--provider", "cpu"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["model"] == str(default_model_path("cpu")) and summary["methods"]["model"]["pairs"] == 1
