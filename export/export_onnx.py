@@ -38,8 +38,9 @@ OPSET = 17
 # the pixels at 1e-3 px and every pixel at 0.05 px.
 PARITY_P99_PX, PARITY_MAX_PX = 1e-3, 0.05
 # The runtime enlarges input images whose shorter side is under this (metadata min_network_side, at most 4x): the
-# networks here are trained on disparities of ~3-200 px at 224 x 448 crops and measured far more exact on small
-# cameras' pairs once enlarged (synthetic held-out at 160 x 128: EPE 2.9 -> 0.24 px; docs/accuracy.md).
+# networks here are trained on disparities of ~3-200 px at 224 x 448 crops and measured more exact on small
+# cameras' pairs once enlarged (the shipped model on the synthetic held-out set at 160 x 128: EPE 0.58 -> 0.27 px;
+# docs/accuracy.md).
 RECOMMENDED_MIN_SIDE_PX = 512
 # The confidence is a sum of softmax probabilities, upstream of the refinement: float rounding only.
 PARITY_CONFIDENCE_MAX = 1e-3

@@ -1,8 +1,6 @@
 """Disparity regression: a 3D head per stage, then the soft-argmin expectation over disparities."""
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -10,11 +8,8 @@ from torch import nn
 from .aggregation import convbn3d
 
 # Half-width (full-resolution px) of the confidence window: +-8 px is +-2 planes at 1/4 resolution, +-8 planes in
-# "full" mode. Measured on the shipped checkpoint against +-4 px, the normalised entropy and the peak probability
-# (mean AUSE, synthetic held-out pairs 900000-9 / the 4 shared real GT frames): +-8 px 0.183 / 0.599 px, +-4 px
-# 0.210 / 0.659, entropy 0.241 / 0.750, peak 0.272 / 0.833; on pairs 900010-19: +-8 px 0.230, +-12 px 0.271, the
-# distribution's standard deviation 0.281 (real: 0.620, 0.706); on 900020-31 the mean of the +-4 and +-8 px masses
-# 0.267 against 0.277 (real 0.648 against 0.599).
+# "full" mode. Chosen by AUSE against +-4 and +-12 px, the normalised entropy, the peak probability and the spread
+# (numbers in docs/accuracy.md).
 CONFIDENCE_RADIUS_PX = 8.0
 QUARTER_PLANE_PX = 4.0  # the cost volume has max_disparity / 4 planes (rresm.py): 4 px apart
 CONFIDENCE_DEFINITION = (
@@ -116,8 +111,3 @@ def window_mass(prob: torch.Tensor, radius: int) -> torch.Tensor:
     sums = F.avg_pool3d(prob[:, None], (k, 1, 1), stride=1, padding=(radius, 0, 0), count_include_pad=True) * k
     return sums.amax(2)  # [N, 1, h, w]
 
-
-def normalised_entropy_confidence(prob: torch.Tensor) -> torch.Tensor:
-    """[N, P, h, w] -> [N, 1, h, w]: 1 - H(p) / log P, the alternative definition measured against window_mass."""
-    entropy = -(prob * prob.clamp_min(1e-12).log()).sum(1, keepdim=True)
-    return 1.0 - entropy / math.log(prob.shape[1])

@@ -39,9 +39,9 @@ ImageSource = str | Path | np.ndarray
 # strip is missing.
 LOW_VALID_FRACTION = 0.6
 # The network is known to handle inputs whose shorter side is at least this many pixels (it was trained on 224 x 448
-# crops of 512-row frames). Smaller, the scene's disparities shrink with it and fine structure falls under the
-# quarter-resolution cost volume: the sample run at scale 0.25 (160 x 128) gives a median of 44.7 mm where the truth
-# is ~82 mm, with no other symptom.
+# crops). Smaller, fine structure falls under the quarter-resolution cost volume: the sample run at scale 0.25
+# (160 x 128) gave a median of 44.7 mm against ~83 with the 5500-step model (82.6 mm with the 6000-step one, which
+# saw disparities from ~3 px, but its small-scale errors are larger: docs/accuracy.md).
 MIN_NETWORK_SIDE_PX = 256
 # The smallest disparity (input pixels) at which a median depth is still a measurement: at 2 px a 0.25 px error is a
 # 12 % depth error. With max_disparity this bounds the plausible median depth: f*B/max_disparity .. f*B/2.
@@ -51,7 +51,7 @@ MAX_MIN_NETWORK_SIDE = 8192
 # Depth PNGs store round(mm * 256) in uint16: anything above this is written as 0 (unknown).
 PNG_MAX_DEPTH_MM = 65535 / PNG_SCALE
 # Pixels whose network confidence (graph output ``confidence``, metadata ``confidence_definition``) is below this
-# are not valid. Measured with the shipped checkpoint on the four shared real GT frames (Middlebury Motorcycle,
+# are not valid. Measured with the 5500-step checkpoint on the four shared real GT frames (Middlebury Motorcycle,
 # Teddy, Cones, KITTI 000005): 0.8 drops 2.4 % of their GT pixels (at most 4.4 %, KITTI), 94 % of the dropped have
 # an error over 3 px; 0.9 drops 5.4 % (10 % on KITTI) at 88 %. Most gross errors are confident (a wrong single
 # peak): 0.8 removes 10 % of them; the threshold guards against the flat and two-peaked cases, not all errors.
@@ -352,10 +352,9 @@ class DepthEstimator:
 
 def model_min_side(session) -> int:
     """The shorter side (px) the model asks its inputs to be enlarged to (metadata ``min_network_side``), 0 if none."""
-    metadata = getattr(session, "metadata", {})  # the benchmark's PyTorch stand-in has none
-    if "min_network_side" not in metadata:
+    if "min_network_side" not in session.metadata:
         return 0
-    return int_metadata(metadata, "min_network_side", session.path, MAX_MIN_NETWORK_SIDE)
+    return int_metadata(session.metadata, "min_network_side", session.path, MAX_MIN_NETWORK_SIDE)
 
 
 def _run_network(session, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
