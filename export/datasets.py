@@ -33,10 +33,12 @@ from rresm_infer.errors import CalibrationError, ImageError
 from rresm_infer.formats import IMAGE_SUFFIXES, DISPARITY_SUFFIXES, list_folder_pairs, read_disparity
 
 from .augment import Augmentation, StereoSample, centre_crop
-from .synthetic import render_pair
+from .synthetic import LOOKS, render_pair
 
 # Synthetic validation scenes come from this seed offset, disjoint from the training scenes of any small seed.
 VALIDATION_SEED_OFFSET = 1_000_003
+# The endoscopic look draws its scenes from other seeds, so a mix of both looks is a mix of scenes too.
+ENDOSCOPIC_SEED_OFFSET = 2_000_029
 DEFAULT_SYNTHETIC_SIZE = (256, 512)
 
 
@@ -104,7 +106,8 @@ class SyntheticStereoDataset(StereoDataset):
 
     The focal length of item i is drawn log-uniformly from ``focal_range`` (px): the same scenes seen at other
     scales, as from endoscopes of other resolutions or after downsampling. ``render_options`` go to
-    :func:`export.synthetic.render_pair` (``baseline_mm``, ``depth_range_mm``, ``max_instruments``, ``clean``).
+    :func:`export.synthetic.render_pair` (``baseline_mm``, ``depth_range_mm``, ``max_instruments``, ``clean``,
+    ``look``).
     """
 
     def __init__(self, length: int, seed: int, height: int, width: int,
@@ -508,23 +511,27 @@ class Transformed(Dataset):
 
 
 def _make_source(kind: str, argument: str, crop: tuple[int, int] | None, seed: int) -> StereoDataset:
-    if kind in ("synthetic", "synthetic-val"):
+    look_name, _, role = kind.partition("-")
+    if look_name in ("synthetic", "endoscopic") and role in ("", "val"):
         size = crop or DEFAULT_SYNTHETIC_SIZE
-        offset = VALIDATION_SEED_OFFSET if kind == "synthetic-val" else 0
+        offset = (VALIDATION_SEED_OFFSET if role == "val" else 0) + (
+            ENDOSCOPIC_SEED_OFFSET if look_name == "endoscopic" else 0)
+        look = LOOKS["endoscopic" if look_name == "endoscopic" else "textured"]
         count, at, focal = argument.partition("@")
         if not at:
-            return SyntheticStereoDataset(int(count), seed + offset, *size)
+            return SyntheticStereoDataset(int(count), seed + offset, *size, look=look)
         lo, dash, hi = focal.partition("-")
         if not dash or not 0 < float(lo) <= float(hi):
             raise ValueError(f"synthetic focal range {focal!r} is not LO-HI px with 0 < LO <= HI")
-        return SyntheticStereoDataset(int(count), seed + offset, *size, focal_range=(float(lo), float(hi)))
+        return SyntheticStereoDataset(int(count), seed + offset, *size, focal_range=(float(lo), float(hi)),
+                                      look=look)
     factories: dict[str, Callable[[str], StereoDataset]] = {
         "folder": FolderStereoDataset, "servct": SERVCTDataset, "scared": SCAREDKeyframeDataset,
         "scared-video": SCAREDVideoDataset,
     }
     if kind not in factories:
-        raise ValueError(f"unknown data source {kind!r}; expected synthetic, synthetic-val, "
-                         f"{', '.join(factories)}")
+        raise ValueError(f"unknown data source {kind!r}; expected synthetic, synthetic-val, endoscopic, "
+                         f"endoscopic-val, {', '.join(factories)}")
     return factories[kind](argument)
 
 
@@ -534,7 +541,8 @@ def build_dataset(spec: str, crop: tuple[int, int] | None = None, seed: int = 0,
 
     Kinds: ``synthetic:N`` (N rendered pairs of the crop size, default 256x512; ``synthetic:N@LO-HI`` draws the
     focal length log-uniformly from LO..HI px instead of 517.5..1035, e.g. ``@130-1035`` for disparities from
-    ~3 px), ``synthetic-val:N`` (the same from held-out seeds), ``folder:PATH``, ``servct:PATH``, ``scared:PATH``, ``scared-video:PATH``. A part may end
+    ~3 px), ``synthetic-val:N`` (the same from held-out seeds), ``endoscopic:N[@LO-HI]`` and ``endoscopic-val:N``
+    (the same in :data:`export.synthetic.ENDOSCOPIC`'s look, from other scenes), ``folder:PATH``, ``servct:PATH``, ``scared:PATH``, ``scared-video:PATH``. A part may end
     in ``*K`` to repeat it K times, e.g. ``servct:/data/serv-ct*20`` to weigh a small real set up against a large
     synthetic one. With ``train`` each item is augmented (random ``crop``, flips, photometric), new every epoch;
     otherwise it is only centre-cropped to ``crop`` (if given). Paths must not contain commas.

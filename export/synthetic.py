@@ -22,6 +22,7 @@ sensor noise. ``clean=True`` turns those off, leaving two views that agree up to
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -174,6 +175,70 @@ def _srgb_to_linear(rgb: tuple[float, float, float] | np.ndarray) -> np.ndarray:
 _TISSUE_PALETTE = _srgb_to_linear([(0.82, 0.40, 0.36), (0.92, 0.60, 0.55), (0.62, 0.18, 0.16), (0.93, 0.80, 0.48),
                                    (0.55, 0.20, 0.14)])
 _VESSEL_COLOUR = _srgb_to_linear((0.40, 0.04, 0.06))
+# Endoscopic palette, read off SCARED and Hamlyn frames: pale pink-white serosa and membranes, pink mucosa,
+# purple-red organ, deep red muscle, pale yellow fat; vessels from dark red to violet; clotted blood.
+_ENDO_PALETTE = _srgb_to_linear([(0.88, 0.68, 0.72), (0.84, 0.45, 0.50), (0.52, 0.16, 0.30), (0.66, 0.14, 0.16),
+                                 (0.95, 0.88, 0.72)])
+_ENDO_VESSEL_COLOURS = _srgb_to_linear([(0.45, 0.05, 0.08), (0.35, 0.08, 0.25)])
+_BLOOD_COLOUR = _srgb_to_linear((0.42, 0.02, 0.03))
+
+
+@dataclass(frozen=True)
+class Look:
+    """How a scene is painted and lit; the geometry and its ground truth do not depend on it.
+
+    Args:
+        palette: linear-RGB tissue colours, and ``palette_weights`` the chance of each as one of a layer's two.
+        mix_cell: size range of the colour-mixture features, as a fraction of the focal length.
+        contrast: floor and span of the grain contrast (the grey detail factor's log-amplitude), which fades
+            from floor + span to the floor in low-texture regions.
+        fat, fat_chance: the fat patches' colour and the chance that a layer has them.
+        vessels: the vessels' colours (one drawn per layer).
+        vessel_trees, vessel_thickness: number of vessel trees and their trunk width (px at f = 1035).
+        vessel_steps, vessel_wiggle: segments per trunk and the heading's random turn per segment (rad).
+        micro_relief: normal perturbation that breaks highlights into glints (0: highlights follow the geometry).
+        shininess, spec_strength: ranges of the specular lobe's exponent and of its strength's square root.
+        detail_cell: size range of the grain's finest features, as a fraction of the focal length.
+        vignette: range of the radial light falloff at the corners.
+        exposure: range of the grey level (linear, 0..1) the auto-exposure gives the 90th percentile.
+        blur_scale: factor on the optical blur's width.
+        rim, haze, blood, interlace: probabilities of a black circular field stop, a smoke veil, blood pools and
+            line-doubled (de-interlaced) frames.
+    """
+
+    palette: np.ndarray
+    palette_weights: tuple[float, ...]
+    mix_cell: tuple[float, float]
+    contrast: tuple[float, float]
+    fat: np.ndarray
+    fat_chance: float
+    vessels: np.ndarray
+    vessel_trees: tuple[int, int]
+    vessel_thickness: tuple[float, float]
+    vessel_steps: tuple[int, int]
+    vessel_wiggle: float
+    micro_relief: tuple[float, float]
+    shininess: tuple[float, float]
+    spec_strength: tuple[float, float]
+    detail_cell: tuple[float, float]
+    vignette: tuple[float, float]
+    exposure: tuple[float, float]
+    blur_scale: float
+    rim: float = 0.0
+    haze: float = 0.0
+    blood: float = 0.0
+    interlace: float = 0.0
+
+
+# The look the shipped models were trained on: grain and blotches everywhere, scattered glints.
+TEXTURED = Look(_TISSUE_PALETTE, (0.4, 0.25, 0.15, 0.05, 0.15), (0.1, 0.3), (0.03, 0.25), _TISSUE_PALETTE[3], 0.4,
+                _VESSEL_COLOUR[None], (2, 7), (2.0, 7.0), (20, 60), 0.25, (0.2, 0.2), (40.0, 120.0), (0.0, 1.5), (0.01, 0.03), (0.15, 0.5), (0.75, 0.75), 1.0)
+# Closer to real endoscopy: smooth wet tissue with large low-texture areas, dense fine vessels, highlights where the
+# geometry puts them, light falloff to a dark or black rim, smoke, blood.
+ENDOSCOPIC = Look(_ENDO_PALETTE, (0.35, 0.3, 0.25, 0.1, 0.0), (0.2, 0.6), (0.05, 0.2), _ENDO_PALETTE[4], 0.2,
+                  _ENDO_VESSEL_COLOURS, (8, 20), (2.0, 6.0), (40, 120), 0.08, (0.0, 0.06), (8.0, 60.0), (0.7, 1.6), (0.004, 0.015),
+                  (0.2, 0.7), (0.35, 0.65), 0.5, rim=0.2, haze=0.25, blood=0.2, interlace=0.1)
+LOOKS = {"textured": TEXTURED, "endoscopic": ENDOSCOPIC}
 
 
 def _resize(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -218,6 +283,20 @@ def _fractal_noise(rng: np.random.Generator, shape: tuple[int, int], cell: float
 def _smoothstep(x: np.ndarray) -> np.ndarray:
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
+
+
+def _draw(rng: np.random.Generator, bounds: tuple[float, float]) -> float:
+    """Uniform in ``bounds``; a fixed value (lo == hi) takes no draw, so a look that fixes it keeps the random
+    stream, and the scenes, of a look that never drew it."""
+    return bounds[0] if bounds[0] == bounds[1] else float(rng.uniform(*bounds))
+
+
+def _draw_index(rng: np.random.Generator, n: int) -> int:
+    return 0 if n == 1 else int(rng.integers(0, n))
+
+
+def _happens(rng: np.random.Generator, probability: float) -> bool:
+    return probability > 0 and rng.random() < probability
 
 
 def _soft_clamp(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -283,21 +362,21 @@ def _tissue_inverse_depth(rng: np.random.Generator, cam: _Camera, grid: _Grid, c
     return _soft_clamp(w, 1.0 / depth_range[1], 1.0 / depth_range[0])
 
 
-def _vessel_map(rng: np.random.Generator, shape: tuple[int, int], scale: float) -> np.ndarray:
+def _vessel_map(rng: np.random.Generator, shape: tuple[int, int], scale: float, look: Look) -> np.ndarray:
     """Branching dark curves (vessel trees) as a float32 coverage map in [0, 1]; ``scale`` is px per unit size."""
     h, w = shape
     canvas = np.zeros(shape, np.float32)
     step = max(2.0, 4.0 * scale)
-    for _ in range(rng.integers(2, 7)):
+    for _ in range(rng.integers(*look.vessel_trees)):
         # A stack of branches (x, y, heading, thickness, steps): the loop runs over branch segments, not pixels.
         stack = [(rng.uniform(-0.1, 1.1) * w, rng.uniform(-0.1, 1.1) * h, rng.uniform(0, 2 * math.pi),
-                  rng.uniform(2.0, 7.0) * scale, int(rng.integers(20, 60)))]
+                  rng.uniform(*look.vessel_thickness) * scale, int(rng.integers(*look.vessel_steps)))]
         strength = rng.uniform(0.35, 1.0)
         while stack:
             x, y, heading, thick, steps = stack.pop()
             pts = [(x, y)]
             for _ in range(steps):
-                heading += rng.normal(0.0, 0.25)
+                heading += rng.normal(0.0, look.vessel_wiggle)
                 x, y = x + step * math.cos(heading), y + step * math.sin(heading)
                 pts.append((x, y))
                 if thick > 1.2 * scale and rng.random() < 0.06 and len(stack) < 40:
@@ -310,33 +389,40 @@ def _vessel_map(rng: np.random.Generator, shape: tuple[int, int], scale: float) 
     return cv2.GaussianBlur(canvas, (0, 0), max(1.0, 0.8 * scale))
 
 
-def _tissue_albedo(rng: np.random.Generator, cam: _Camera, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Linear-RGB albedo as a colour (palette mixtures and fat patches drawn 4x coarser, vessels) times a grey
+def _tissue_albedo(rng: np.random.Generator, cam: _Camera, shape: tuple[int, int],
+                   look: Look) -> tuple[np.ndarray, np.ndarray]:
+    """Linear-RGB albedo as a colour (palette mixtures, fat patches and blood drawn 4x coarser, vessels) times a grey
     detail factor whose contrast fades to almost nothing in places."""
     f = cam.focal
     step = 4
     coarse = (-(-shape[0] // step), -(-shape[1] // step))
-    idx = rng.choice(len(_TISSUE_PALETTE), size=2, replace=False, p=(0.4, 0.25, 0.15, 0.05, 0.15))
+    idx = rng.choice(len(look.palette), size=2, replace=False, p=look.palette_weights)
     tint = rng.uniform(0.9, 1.1, 3).astype(np.float32)
-    a, b = _TISSUE_PALETTE[idx[0]] * tint, _TISSUE_PALETTE[idx[1]] * tint
-    mix = _smoothstep(0.5 + 0.6 * _fractal_noise(rng, coarse, rng.uniform(0.1, 0.3) * f / step, 3))
+    a, b = look.palette[idx[0]] * tint, look.palette[idx[1]] * tint
+    mix = _smoothstep(0.5 + 0.6 * _fractal_noise(rng, coarse, rng.uniform(*look.mix_cell) * f / step, 3))
     base = a + mix[..., None] * (b - a)
-    if rng.random() < 0.4:  # fat: yellow patches with soft borders
+    if rng.random() < look.fat_chance:  # fat: yellow patches with soft borders
         fat = _fractal_noise(rng, coarse, rng.uniform(0.08, 0.2) * f / step, 3)
         fat = _smoothstep(2.0 * (fat - rng.uniform(0.7, 1.6)))
-        base += fat[..., None] * (_TISSUE_PALETTE[3] * tint - base)
+        base += fat[..., None] * (look.fat * tint - base)
+    if _happens(rng, look.blood):  # pools of blood: dark, saturated, with fairly sharp borders
+        pool = _fractal_noise(rng, coarse, rng.uniform(0.1, 0.3) * f / step, 3)
+        pool = _smoothstep(2.0 * (pool - rng.uniform(1.0, 2.0)))
+        base += pool[..., None] * (_BLOOD_COLOUR - base)
     # Low-texture regions are where stereo fails.
-    contrast = 0.03 + 0.25 * _smoothstep(0.5 + 0.7 * _fractal_noise(rng, coarse, 0.2 * f / step, 2))
+    floor, span = look.contrast
+    contrast = floor + span * _smoothstep(0.5 + 0.7 * _fractal_noise(rng, coarse, 0.2 * f / step, 2))
     base_contrast = _resize(np.dstack([base, contrast]).astype(np.float32), shape)
     albedo = base_contrast[..., :3]
-    vessels = _vessel_map(rng, shape, f / 1035.0) * np.float32(rng.uniform(0.5, 0.95))
-    albedo += vessels[..., None] * (_VESSEL_COLOUR * tint - albedo)
-    detail = _fractal_noise(rng, shape, rng.uniform(0.01, 0.03) * f, 4, 0.6)
+    vessels = _vessel_map(rng, shape, f / 1035.0, look) * np.float32(rng.uniform(0.5, 0.95))
+    vessel_colour = look.vessels[_draw_index(rng, len(look.vessels))]
+    albedo += vessels[..., None] * (vessel_colour * tint - albedo)
+    detail = _fractal_noise(rng, shape, rng.uniform(*look.detail_cell) * f, 4, 0.6)
     return albedo, np.exp(base_contrast[..., 3] * detail)
 
 
 def _shading(rng: np.random.Generator, cam: _Camera, grid: _Grid, inv_depth: np.ndarray,
-             light: np.ndarray) -> np.ndarray:
+             light: np.ndarray, look: Look) -> np.ndarray:
     """(H, grid.width, 3): diffuse light (inverse-square falloff from the light at the endoscope tip) and the
     specular highlight seen from the left and from the right camera. Drawn 2x coarser: lighting is smooth."""
     step = 2
@@ -352,11 +438,12 @@ def _shading(rng: np.random.Generator, cam: _Camera, grid: _Grid, inv_depth: np.
     diffuse = (0.15 + 0.85 * np.clip(np.sum(n * to_light, axis=-1), 0.0, 1.0)) / (dist[..., 0] ** 2)
 
     # Wet tissue: micro-relief perturbs the normals, so a smooth surface still glints in small scattered spots.
+    micro = _draw(rng, look.micro_relief)
     nb = n.copy()
-    nb[..., 0] += 0.2 * _fractal_noise(rng, z.shape, 5.0, 2)
-    nb[..., 1] += 0.2 * _fractal_noise(rng, z.shape, 5.0, 2)
+    nb[..., 0] += micro * _fractal_noise(rng, z.shape, 5.0, 2)
+    nb[..., 1] += micro * _fractal_noise(rng, z.shape, 5.0, 2)
     nb /= np.linalg.norm(nb, axis=-1, keepdims=True)
-    shininess, strength = rng.uniform(40.0, 120.0), rng.uniform(0.0, 1.5) ** 2
+    shininess, strength = rng.uniform(*look.shininess), rng.uniform(*look.spec_strength) ** 2
     maps = [cv2.GaussianBlur(diffuse.astype(np.float32), (0, 0), 1.5)]  # the same lattice-phase ripple
     for cam_x in (0.0, cam.baseline):
         to_eye = np.array([cam_x, 0.0, 0.0]) - p
@@ -380,15 +467,16 @@ def _flap_alpha(rng: np.random.Generator, cam: _Camera, grid: _Grid) -> np.ndarr
 
 
 def _make_tissue(rng: np.random.Generator, cam: _Camera, grid: _Grid, centre_depth: float,
-                 depth_range: tuple[float, float], light: np.ndarray, over: _Tissue | None = None) -> _Tissue:
+                 depth_range: tuple[float, float], light: np.ndarray, look: Look,
+                 over: _Tissue | None = None) -> _Tissue:
     """A tissue layer; ``over``: the layer it lies on, which makes this one a flap with a soft border that stays
     at least 3 % nearer than ``over`` everywhere (layers that cut through each other would show seams)."""
     inv_depth = _tissue_inverse_depth(rng, cam, grid, centre_depth, depth_range)
     if over is not None:
         # Both layers rise by at most MAX_DISPARITY_STEP per column and so does their maximum; the cap only lowers.
         inv_depth = np.minimum(np.maximum(inv_depth, 1.03 * over.inv_depth), 1.0 / depth_range[0])
-    albedo, detail = _tissue_albedo(rng, cam, grid.shape)
-    light_maps = _shading(rng, cam, grid, inv_depth, light)
+    albedo, detail = _tissue_albedo(rng, cam, grid.shape, look)
+    light_maps = _shading(rng, cam, grid, inv_depth, light, look)
     alpha = _flap_alpha(rng, cam, grid) if over is not None else None
     # Right-image column of every grid sample: x_r = x_l - f b w. Increasing along rows (slope-limited surface).
     to_grid = _RowLookup(grid.columns()[None, :] - cam.fb * inv_depth)
@@ -539,14 +627,14 @@ def _tissue_view(layer: _Tissue, scene: _Scene, right: bool, xs: np.ndarray | No
 
 
 def _make_scene(rng: np.random.Generator, cam: _Camera, depth_range: tuple[float, float],
-                max_instruments: int) -> _Scene:
+                max_instruments: int, look: Look) -> _Scene:
     grid = _Grid(-3, cam.height, cam.width + int(math.ceil(cam.fb / depth_range[0])) + 8)
     light = np.array([cam.baseline / 2.0, -1.0, 0.0])  # the light guide sits between the lenses, slightly above
     lo, hi = math.log(max(depth_range[0] * 1.5, 30.0)), math.log(min(depth_range[1] * 0.75, 150.0))
     centre = math.exp(rng.uniform(lo, hi))
-    tissues = [_make_tissue(rng, cam, grid, centre, depth_range, light)]
+    tissues = [_make_tissue(rng, cam, grid, centre, depth_range, light, look)]
     if rng.random() < 0.45:
-        tissues.append(_make_tissue(rng, cam, grid, centre * rng.uniform(0.55, 0.85), depth_range, light,
+        tissues.append(_make_tissue(rng, cam, grid, centre * rng.uniform(0.55, 0.85), depth_range, light, look,
                                     over=tissues[0]))
     count = int(rng.integers(0, max_instruments + 1)) if max_instruments > 0 else 0
     shafts = _make_shafts(rng, cam, grid, tissues[0], depth_range, count)
@@ -596,40 +684,44 @@ _TONE_LUT = np.round(255.0 * (1.0 - np.exp(-1.4 * 4.0 * (np.arange(_TONE_SIZE) /
                      ** (1.0 / 2.2)).astype(np.int16)
 
 
-def _finish(rng: np.random.Generator, linear: np.ndarray, spec: np.ndarray, gain: np.ndarray, look: dict,
-            clean: bool) -> np.ndarray:
-    """Linear radiance -> 8-bit RGB: exposure and vignetting (``gain``, per pixel), highlights, blur, tone curve and
-    gamma, sensor noise."""
+def _finish(rng: np.random.Generator, linear: np.ndarray, spec: np.ndarray, gain: np.ndarray, finish: dict,
+            clean: bool, veil: np.ndarray | None = None) -> np.ndarray:
+    """Linear radiance -> 8-bit RGB: exposure and vignetting (``gain``, per pixel), highlights, a smoke ``veil``
+    (already exposed), blur, tone curve and gamma, sensor noise."""
     img = linear * gain[..., None]
     if not clean:
-        img += (spec * (gain * np.float32(look["spec_gain"])))[..., None]
-        if look["blur"] > 0.3:
-            img = cv2.GaussianBlur(img, (0, 0), look["blur"])
+        img += (spec * (gain * np.float32(finish["spec_gain"])))[..., None]
+        if veil is not None:
+            img += veil
+        if finish["blur"] > 0.3:
+            img = cv2.GaussianBlur(img, (0, 0), finish["blur"])
     img *= np.float32((_TONE_SIZE - 1) ** 2 / 4.0)
     np.sqrt(np.maximum(img, 0.0, out=img), out=img)  # bicubic resampling may undershoot zero
     out = np.take(_TONE_LUT, img.astype(np.int32), mode="clip")
     if clean:
         return out.astype(np.uint8)
     # Shot noise is about constant after a square-root-like gamma: one noise level in 8-bit units.
-    noise = np.round(_GAUSS_LUT * np.float32(look["noise"] * 255.0)).astype(np.int16)
+    noise = np.round(_GAUSS_LUT * np.float32(finish["noise"] * 255.0)).astype(np.int16)
     out += noise[rng.integers(0, 256, out.shape, dtype=np.uint8)]
     return np.clip(out, 0, 255, out=out).astype(np.uint8)
 
 
 def render_pair(seed: int, height: int, width: int, focal_px: float = 1035.0, baseline_mm: float = 4.1, *,
                 depth_range_mm: tuple[float, float] = DEPTH_RANGE_MM, max_instruments: int = 2,
-                clean: bool = False) -> SyntheticPair:
+                clean: bool = False, look: Look = TEXTURED) -> SyntheticPair:
     """Render the stereo pair of scene ``seed`` at ``height`` x ``width`` px with its exact ground truth.
 
     Same arguments, same arrays. ``clean=True`` renders the same scene without the effects that legitimately differ
-    between the views (highlights, vignetting, blur, noise): then ``right`` warped by ``disparity_left`` matches
-    ``left`` on non-occluded pixels, up to texture interpolation.
+    between the views (highlights, vignetting, field stop, smoke, blur, noise, interlacing): then ``right`` warped by
+    ``disparity_left`` matches ``left`` on non-occluded pixels, up to texture interpolation. ``look``: how the
+    scene is painted and lit (:data:`TEXTURED`, :data:`ENDOSCOPIC`); the geometry of a seed depends on it only
+    through the random stream.
     """
     if height < 8 or width < 8:
         raise ValueError("render_pair needs at least 8 x 8 pixels")
     rng = np.random.default_rng(seed)
     cam = _Camera(height, width, float(focal_px), float(baseline_mm))
-    scene = _make_scene(rng, cam, depth_range_mm, max_instruments)
+    scene = _make_scene(rng, cam, depth_range_mm, max_instruments, look)
     xs = np.ascontiguousarray(np.broadcast_to(np.arange(width, dtype=np.float64)[None, :], (height, width)))
 
     cand_r = [_shaft_candidates(s, cam, cam.baseline) for s in scene.shafts]
@@ -649,15 +741,53 @@ def render_pair(seed: int, height: int, width: int, focal_px: float = 1035.0, ba
 
     yy, xx = np.ogrid[0:height, 0:width]
     r2 = (((xx - cam.cx) ** 2 + (yy - cam.cy) ** 2) / (cam.cx ** 2 + cam.cy ** 2)).astype(np.float32)
-    look = {"spec_gain": rng.uniform(0.5, 1.0), "blur": rng.uniform(0.0, 1.2), "noise": rng.uniform(0.003, 0.02)}
-    vignette = np.float32(0.0) if clean else np.float32(rng.uniform(0.15, 0.5))
+    finish = {"spec_gain": rng.uniform(0.5, 1.0), "blur": rng.uniform(0.0, 1.2) * look.blur_scale,
+              "noise": rng.uniform(0.003, 0.02)}
+    vignette = np.float32(0.0) if clean else np.float32(_draw(rng, look.vignette))
     # One exposure for both views (auto-exposure on the left image): near tissue bright, far tissue dark.
-    exposure = 0.75 / max(float(np.percentile(colour_l[::4, ::4].max(axis=-1), 90)), 1e-12)
+    exposure = _draw(rng, look.exposure) / max(float(np.percentile(colour_l[::4, ::4].max(axis=-1), 90)), 1e-12)
     gain = np.float32(exposure) * (1.0 - vignette * r2)
-    left = _finish(rng, colour_l, spec_l, gain, look, clean)
-    right = _finish(rng, colour_r, spec_r, gain, look, clean)
-    return SyntheticPair(left, right, disp_l.astype(np.float32), (cam.fb / depth_r).astype(np.float32), occluded,
+    veil = None
+    if not clean:
+        if _happens(rng, look.rim):
+            gain *= _field_stop(rng, cam, r2)
+        if _happens(rng, look.haze):
+            veil = _smoke(rng, cam) * (gain / np.float32(exposure))[..., None]
+    left = _finish(rng, colour_l, spec_l, gain, finish, clean, veil)
+    right = _finish(rng, colour_r, spec_r, gain, finish, clean, veil)
+    pair = SyntheticPair(left, right, disp_l.astype(np.float32), (cam.fb / depth_r).astype(np.float32), occluded,
                          depth_l.astype(np.float32), cam.focal, cam.baseline)
+    return _line_doubled(pair) if not clean and _happens(rng, look.interlace) else pair
+
+
+def _field_stop(rng: np.random.Generator, cam: _Camera, r2: np.ndarray) -> np.ndarray:
+    """The scope's circular field stop: 1 inside a circle a little smaller than the image diagonal, 0 (black)
+    outside, with a soft edge of a few px. Fixed in each camera's image, so the same in both views."""
+    radius = rng.uniform(0.75, 1.0)  # as a fraction of the half-diagonal, the unit of r2
+    edge = rng.uniform(1.0, 6.0) / math.hypot(cam.cx, cam.cy)
+    return _smoothstep((radius - np.sqrt(r2)) / np.float32(edge) + 0.5).astype(np.float32)
+
+
+def _smoke(rng: np.random.Generator, cam: _Camera) -> np.ndarray:
+    """A smoke veil (H, W, 3), exposed linear radiance: smooth, whitish, lit by the scope like the tissue. Drawn in
+    image space and the same in both views: smoke is diffuse and near, so it carries no disparity to match."""
+    f = cam.focal
+    density = _smoothstep(0.5 + 0.5 * _fractal_noise(rng, (cam.height, cam.width), rng.uniform(0.2, 0.5) * f, 2))
+    colour = np.array([0.85, 0.82, 0.80], np.float32) * np.float32(rng.uniform(0.05, 0.35))
+    return density[..., None] * colour
+
+
+def _line_doubled(pair: SyntheticPair) -> SyntheticPair:
+    """Both views and their ground truth with every odd row a copy of the even row above: a de-interlaced frame
+    keeps one field, as in the Hamlyn recordings."""
+    def double(a: np.ndarray) -> np.ndarray:
+        out = a.copy()
+        out[1::2] = a[0:a.shape[0] - 1:2]
+        return out
+    return dataclasses.replace(pair, left=double(pair.left), right=double(pair.right),
+                               disparity_left=double(pair.disparity_left),
+                               disparity_right=double(pair.disparity_right),
+                               occlusion_left=double(pair.occlusion_left), depth_left=double(pair.depth_left))
 
 
 def disparity_colours(disparity: np.ndarray) -> np.ndarray:
@@ -702,6 +832,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--width", type=int, default=1280)
     parser.add_argument("--focal", type=float, default=1035.0)
     parser.add_argument("--baseline", type=float, default=4.1)
+    parser.add_argument("--look", choices=sorted(LOOKS), default="textured", help="how scenes are painted and lit")
     parser.add_argument("--preview", type=Path, help="also write the first pair as left | right | disparity")
     args = parser.parse_args(argv)
     if args.out is None and args.preview is None:
@@ -712,7 +843,7 @@ def main(argv: list[str] | None = None) -> None:
     count = args.count if args.out is not None else 1
     digits = max(6, len(str(args.seed + count)))
     for i in range(count):
-        pair = render_pair(args.seed + i, args.height, args.width, args.focal, args.baseline)
+        pair = render_pair(args.seed + i, args.height, args.width, args.focal, args.baseline, look=LOOKS[args.look])
         if args.out is not None:
             write_sample(args.out, f"{args.seed + i:0{digits}d}", pair)
         if i == 0 and args.preview is not None:

@@ -324,3 +324,15 @@ def test_synthetic_spec_with_a_focal_range():
     assert all(130 <= f <= 260 for f in focals)
     with pytest.raises(ValueError, match="focal range"):
         build_dataset("synthetic:4@300-200", crop=(32, 48))
+
+
+def test_endoscopic_spec_renders_the_endoscopic_look_from_other_scenes():
+    from export.synthetic import ENDOSCOPIC, render_pair
+    endo = build_dataset("endoscopic:2@300-400", crop=(32, 48), seed=1, train=False)
+    plain = build_dataset("synthetic:2@300-400", crop=(32, 48), seed=1, train=False)
+    scene_seed, focal = endo.source.scene(1)
+    assert 300 <= focal <= 400 and scene_seed != plain.source.scene(1)[0]
+    pair = render_pair(scene_seed, 32, 48, focal, look=ENDOSCOPIC)
+    np.testing.assert_allclose(endo[1]["left"].permute(1, 2, 0).numpy(), pair.left / 255.0, atol=1e-6)
+    val = build_dataset("endoscopic-val:2", crop=(32, 48), seed=1, train=False)
+    assert val.source.scene(0)[0] not in (endo.source.scene(0)[0], plain.source.scene(0)[0])

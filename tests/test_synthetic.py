@@ -2,6 +2,8 @@
 and the folder layout its command writes."""
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -15,13 +17,15 @@ SIZE = (96, 128)
 SEEDS = range(8)
 
 
-def _pairs(clean: bool, focal: float = 517.5):
-    return [render_pair(s, *SIZE, focal_px=focal, clean=clean) for s in SEEDS]
+def _pairs(clean: bool, focal: float = 517.5, look: synthetic.Look = synthetic.TEXTURED):
+    return [render_pair(s, *SIZE, focal_px=focal, clean=clean, look=look) for s in SEEDS]
 
 
-@pytest.fixture(scope="module")
-def clean_pairs():
-    return _pairs(clean=True) + [render_pair(s, *SIZE, focal_px=1035.0, clean=True) for s in (20, 21)]
+@pytest.fixture(scope="module", params=sorted(synthetic.LOOKS))
+def clean_pairs(request):
+    look = synthetic.LOOKS[request.param]
+    return _pairs(clean=True, look=look) + [render_pair(s, *SIZE, focal_px=1035.0, clean=True, look=look)
+                                            for s in (20, 21)]
 
 
 def _sample_rows(image: np.ndarray, xs: np.ndarray) -> np.ndarray:
@@ -192,3 +196,30 @@ def test_command_writes_the_plain_layout(tmp_path):
     assert set(np.unique(occ)) <= {0, 255}
     strip = cv2.imread(str(preview))
     assert strip.shape == (48, 3 * 64, 3)
+
+
+# Every optional effect of the endoscopic look switched on.
+_ALL_EFFECTS = dataclasses.replace(synthetic.ENDOSCOPIC, rim=1.0, haze=1.0, blood=1.0, interlace=1.0)
+
+
+def test_line_doubling_copies_even_rows_into_odd_rows_of_views_and_ground_truth():
+    for seed in range(3):
+        p = render_pair(seed, 97, 128, focal_px=517.5, look=_ALL_EFFECTS)  # odd height: the last row stays
+        for field in ("left", "right", "disparity_left", "disparity_right", "occlusion_left", "depth_left"):
+            a = getattr(p, field)
+            np.testing.assert_array_equal(a[1::2], a[0:96:2])
+        # Still the same scene: the ground truth of the even rows is the clean render's.
+        clean = render_pair(seed, 97, 128, focal_px=517.5, look=_ALL_EFFECTS, clean=True)
+        np.testing.assert_array_equal(p.disparity_left[0::2], clean.disparity_left[0::2])
+
+
+def test_field_stop_is_one_inside_its_circle_and_zero_outside():
+    cam = synthetic._Camera(96, 128, 517.5, 4.1)
+    yy, xx = np.ogrid[0:96, 0:128]
+    r = np.hypot(xx - cam.cx, yy - cam.cy) / np.hypot(cam.cx, cam.cy)
+    for seed in range(5):
+        replay = np.random.default_rng(seed)
+        radius, edge = replay.uniform(0.75, 1.0), replay.uniform(1.0, 6.0) / np.hypot(cam.cx, cam.cy)
+        stop = synthetic._field_stop(np.random.default_rng(seed), cam, (r * r).astype(np.float32))
+        assert np.all(stop[r < radius - edge / 2] > 0.999) and np.all(stop[r > radius + edge / 2] < 1e-3)
+        assert stop.min() >= 0.0 and stop.max() <= 1.0
