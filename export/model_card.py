@@ -77,7 +77,7 @@ def validation_curve(log_csv: Path) -> dict:
 
 def build_card(ckpt_path: Path, onnx_path: Path | list[Path], log_csv: Path | None, evals: dict[str, Path], note: str,
                reproduce: dict[str, str] | None = None, wall_seconds: float | None = None,
-               compare: dict[str, Path] | None = None) -> dict:
+               compare: dict[str, Path] | None = None, image_statistics: Path | None = None) -> dict:
     onnx_paths = onnx_path if isinstance(onnx_path, list) else [onnx_path]  # the graph for each runtime
     ckpt = load_checkpoint(ckpt_path)
     config = RRESMConfig.from_dict(ckpt["config"])
@@ -104,6 +104,8 @@ def build_card(ckpt_path: Path, onnx_path: Path | list[Path], log_csv: Path | No
         # Which config ships: the other configs' runs under the same command, beside this one's curve.
         "config_comparison": {name: validation_curve(path) for name, path in {
             **({config.name: log_csv} if log_csv and compare else {}), **(compare or {})}.items()},
+        # How far the training images look from real frames (python -m export.image_statistics --json).
+        "synthetic_vs_real": json.loads(image_statistics.read_text()) if image_statistics else None,
         "reproduce": reproduce or {},
         "paper_vs_release": CHOICES,
         "note": note,
@@ -122,13 +124,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--wall-seconds", type=float, default=None, help="training wall time, measured by the caller")
     p.add_argument("--compare", action="append", default=[],
                    help="config=path/to/log.csv of another config trained by the same command (which config ships)")
+    p.add_argument("--image-statistics", type=Path, default=None,
+                   help="JSON of python -m export.image_statistics: rendered vs real image statistics")
     p.add_argument("--note", default="")
     p.add_argument("--out", required=True, type=Path)
     args = p.parse_args(argv)
     evals = dict(e.split("=", 1) for e in args.eval)
     card = build_card(args.checkpoint, args.onnx, args.log, {k: Path(v) for k, v in evals.items()}, args.note,
                       dict(r.split("=", 1) for r in args.reproduce), args.wall_seconds,
-                      {k: Path(v) for k, v in (c.split("=", 1) for c in args.compare)})
+                      {k: Path(v) for k, v in (c.split("=", 1) for c in args.compare)}, args.image_statistics)
     args.out.write_text(json.dumps(card, indent=2) + "\n")
     print(f"wrote {args.out}")
 

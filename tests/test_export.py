@@ -146,8 +146,11 @@ def test_model_card_is_what_the_runtime_verifies(exported, tmp_path):
     summary.write_text(json.dumps({"model": {"epe": 1.5}, "sgbm_filled": {"epe": 2.0}}))
     second = tmp_path / "model_openvino.onnx"  # a graph per runtime: each gets its own entry
     second.write_bytes(onnx_path.read_bytes()[:-1] + b"\x00")
+    stats = tmp_path / "stats.json"
+    stats.write_text(json.dumps({"rows": [{"name": "real", "colour_w1": 0.0}]}))
     card = build_card(ckpt_path, [onnx_path, second], None, {"synthetic": summary}, "test",
-                      {"synthetic": "rresm-eval ..."}, 12.0)
+                      {"synthetic": "rresm-eval ..."}, 12.0, image_statistics=stats)
+    assert card["synthetic_vs_real"]["rows"][0]["name"] == "real"
     assert card["files"][onnx_path.name]["sha256"] == hashlib.sha256(onnx_path.read_bytes()).hexdigest()
     assert card["files"][second.name]["sha256"] == hashlib.sha256(second.read_bytes()).hexdigest()
     assert card["parameters"]["deployed"] == deployed_parameter_count(model)
