@@ -5,13 +5,17 @@
 A 512 x 640 rectified pair from a SCARED-like endoscope at half resolution (focal 517.5 px, baseline 4.1 mm), its
 calibration (identity rotation, no distortion) and its exact ground-truth disparity (uint16 PNG, px x 256).
 """
+import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from export.synthetic import render_pair
-from rresm_infer.formats import write_uint16_png
+# The training package export/ is not installed (the wheel carries the runtime only): it sits at the checkout's root.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from export.synthetic import render_pair  # noqa: E402
+from rresm_infer.formats import write_uint16_png  # noqa: E402
 
 SEED, HEIGHT, WIDTH, FOCAL, BASELINE = 20261213, 512, 640, 517.5, 4.1
 OUT = Path(__file__).resolve().parent / "sample"

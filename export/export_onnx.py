@@ -10,7 +10,7 @@ The graph's contract, which the runtime relies on:
   input_range, source_checkpoint_sha256, training_data, training_steps, min_network_side, confidence_definition,
   graph_rewrites
 Only the standard ONNX domain, no Loop / Scan / If, opset 17. The traced graph goes through
-``rresm_infer.optimize`` before it is written (ConvTranspose3d as a sub-pixel Conv, the 16 -> 1 head conv as tap
+``rresm_infer.tools.optimize`` before it is written (ConvTranspose3d as a sub-pixel Conv, the 16 -> 1 head conv as tap
 convolutions: onnxruntime's CPU provider ran the plain trace 1.1-1.2x slower), so ``--verify`` checks the graph that
 ships.
 """
@@ -26,7 +26,7 @@ import numpy as np
 import onnx
 import torch
 
-from rresm_infer.optimize import optimize_model
+from rresm_infer.tools.optimize import optimize_model
 
 from .regression import CONFIDENCE_DEFINITION
 from .rresm import RRESM
@@ -67,7 +67,7 @@ def deployed_parameter_count(model: RRESM) -> int:
 
 def export_model(model: RRESM, path: str | Path, metadata: dict[str, str], sample_size: tuple[int, int] | None = None,
                  rewrites: bool = True) -> onnx.ModelProto:
-    """Trace ``model`` to ``path`` with dynamic N, H, W; then add metadata, apply ``rresm_infer.optimize``'s rewrites
+    """Trace ``model`` to ``path`` with dynamic N, H, W; then add metadata, apply ``rresm_infer.tools.optimize``'s rewrites
     (the same numbers, computed the way onnxruntime's CPU provider runs fastest) and check the contract.
 
     ``rewrites=False`` writes the traced graph as it is, for runtimes with kernels of their own for what the rewrites
@@ -186,7 +186,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--version", default="0.1.0")
     p.add_argument("--plain", action="store_true",
-                   help="skip rresm_infer.optimize's rewrites: the graph for OpenVINO (models/rresm_default_openvino.onnx)")
+                   help="skip rresm_infer.tools.optimize's rewrites: the graph for OpenVINO (models/rresm_default_openvino.onnx)")
     p.add_argument("--verify", action="store_true",
                    help="parity against PyTorch on random pairs at two sizes and on the real pair of --real")
     p.add_argument("--real", default=str(Path(__file__).resolve().parents[1].parent / "shared" / "data" /

@@ -416,7 +416,7 @@ def _first_line(e: BaseException) -> str:
 
 DEFAULT_MODEL_FILE = "rresm_default.onnx"
 DEFAULT_MODEL_CARD = "rresm_default.json"
-# The same weights exported without rresm_infer.optimize's rewrites (export_onnx --plain): OpenVINO has its own 3-D
+# The same weights exported without rresm_infer.tools.optimize's rewrites (export_onnx --plain): OpenVINO has its own 3-D
 # transposed-convolution kernels and runs this graph faster than the one rewritten for onnxruntime.
 DEFAULT_OPENVINO_MODEL_FILE = "rresm_default_openvino.onnx"
 

@@ -7,10 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
-from rresm_infer.baseline import SGBMConfig, fill_holes, sgbm_disparity
+from rresm_infer.evaluation.baseline import SGBMConfig, fill_holes, sgbm_disparity
 from rresm_infer.errors import ImageError, RRESMError
 from rresm_infer.formats import read_disparity
-from rresm_infer.metrics import disparity_metrics, valid_prediction_mask
+from rresm_infer.evaluation.metrics import disparity_metrics, valid_prediction_mask
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 MOTORCYCLE = SHARED_DATA / "middlebury2014_motorcycle_Q"

@@ -8,8 +8,8 @@ import pytest
 from click.testing import CliRunner
 from onnx import TensorProto, helper, numpy_helper
 
-from rresm_infer.benchmark import STAGES, main
-from rresm_infer.flops import count_flops
+from rresm_infer.tools.benchmark import STAGES, main
+from rresm_infer.tools.flops import count_flops
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +30,7 @@ def test_json_structure(report):
     assert data["matmul_gflops"]["median"] > 0 and data["machine"]["physical_cores"] >= 1
     paths = {r["path"] for r in data["results"]}
     # The shipped graph carries the optimize rewrites already (the export applies them): no ort-fp32-opt row.
-    from rresm_infer.benchmark import openvino_rows
+    from rresm_infer.tools.benchmark import openvino_rows
 
     assert paths == {"ort-fp32", "torch-fp32", "sgbm", *(name for _, name in openvino_rows())}
     assert {tuple(r["size"]) for r in data["results"]} == {(64, 96), (96, 128)}
@@ -88,7 +88,7 @@ def _conv_transpose_model():
 
 
 def test_opt_row_only_for_a_graph_with_something_to_rewrite(tmp_path):
-    from rresm_infer.benchmark import available_rows, openvino_rows
+    from rresm_infer.tools.benchmark import available_rows, openvino_rows
 
     plain = tmp_path / "plain.onnx"
     onnx.save(_conv_transpose_model(), str(plain))
@@ -99,7 +99,7 @@ def test_opt_row_only_for_a_graph_with_something_to_rewrite(tmp_path):
 def test_flops_count_a_subpixel_rewrite_as_its_conv_transpose():
     """The export's sub-pixel Conv zero-pads each parity's sub-kernel to a common window (2.4x the multiply-adds
     in 3-D); counted by nonzero weights it does the transposed convolution's work: 2 x input voxels x Cin x Cout x 27."""
-    from rresm_infer.optimize import rewrite_conv_transpose
+    from rresm_infer.tools.optimize import rewrite_conv_transpose
 
     model = _conv_transpose_model()
     expected = 2 * (3 * 5 * 7) * 6 * 4 * 27
@@ -110,7 +110,7 @@ def test_flops_count_a_subpixel_rewrite_as_its_conv_transpose():
 
 
 def test_each_int8_file_gets_its_own_row(tmp_path):
-    from rresm_infer.benchmark import available_rows, openvino_rows
+    from rresm_infer.tools.benchmark import available_rows, openvino_rows
 
     model = Path(__file__).resolve().parents[1] / "models" / "rresm_default.onnx"
     a, b = tmp_path / "int8.onnx", tmp_path / "int8-ff.onnx"
@@ -128,7 +128,7 @@ def test_each_int8_file_gets_its_own_row(tmp_path):
 def test_openvino_rows_follow_what_is_installed(monkeypatch):
     import sys
 
-    from rresm_infer.benchmark import openvino_rows
+    from rresm_infer.tools.benchmark import openvino_rows
 
     monkeypatch.setitem(sys.modules, "openvino", None)  # import openvino now raises ImportError
     assert openvino_rows() == []

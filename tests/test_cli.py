@@ -248,13 +248,13 @@ def test_alpha_in_range_is_accepted(tmp_path, constant_model, calib_file, alpha)
 
 @pytest.mark.parametrize("pad_multiple, expected", [("8", (40, 56)), ("16", (48, 64))])
 def test_benchmark_flops_use_the_models_pad_multiple(model_factory, monkeypatch, pad_multiple, expected):
-    import rresm_infer.flops
-    from rresm_infer.benchmark import RowSpec, run_benchmark
+    import rresm_infer.tools.flops
+    from rresm_infer.tools.benchmark import RowSpec, run_benchmark
 
     sizes = []
-    monkeypatch.setattr(rresm_infer.flops, "count_flops",
+    monkeypatch.setattr(rresm_infer.tools.flops, "count_flops",
                         lambda model, h, w: sizes.append((h, w)) or {"total": 1000})
-    monkeypatch.setattr("rresm_infer.benchmark.matmul_gflops", lambda: 1.0)
+    monkeypatch.setattr("rresm_infer.tools.benchmark.matmul_gflops", lambda: 1.0)
     model = model_factory(c=10.0, metadata={"pad_multiple": pad_multiple})
     run_benchmark([RowSpec("ort-fp32", "onnx", str(model))], ((40, 52),), repeats=1, warmup=0, memory=False)
     assert sizes == [expected]  # a hard-coded 32 gives (64, 64) for both
@@ -267,8 +267,8 @@ def test_every_command_names_itself_and_documents_its_options():
         return subprocess.run([sys.executable, "-m", *module_args, "--help"], capture_output=True, text=True,
                               check=True).stdout
 
-    assert helptext("rresm_infer.quantize").startswith("usage: rresm-quantize ")
-    bench = helptext("rresm_infer.benchmark")
+    assert helptext("rresm_infer.tools.quantize").startswith("usage: rresm-quantize ")
+    bench = helptext("rresm_infer.tools.benchmark")
     assert "\n    ort-fp32          the model on onnxruntime" in bench  # one row per line, not one paragraph
     infer = CliRunner().invoke(main, ["--help"]).output
     assert "Where the network runs" in infer.split("--provider", 1)[1].split("--alpha", 1)[0]
@@ -276,7 +276,7 @@ def test_every_command_names_itself_and_documents_its_options():
 
 def test_rresm_eval_defaults_to_the_installed_model(tmp_path):
     """Like rresm-infer, rresm-eval needs no --model: the summary names the shipped file."""
-    from rresm_infer.evaluate import main as eval_main
+    from rresm_infer.evaluation.evaluate import main as eval_main
     from rresm_infer.session import default_model_path
 
     scene = tmp_path / "scene"

@@ -13,11 +13,11 @@ from onnx import TensorProto, helper
 
 from conftest import make_model
 from export.regression import window_mass
-from rresm_infer.baseline import left_right_confidence
 from rresm_infer.cli import main
 from rresm_infer.estimator import DEFAULT_MIN_CONFIDENCE, DepthEstimator
-from rresm_infer.evaluate import confidence_columns, evaluate_pairs, StereoSample
-from rresm_infer.metrics import SPARSIFICATION_FRACTIONS, remaining_epe, sparsification
+from rresm_infer.evaluation.baseline import left_right_confidence
+from rresm_infer.evaluation.evaluate import confidence_columns, evaluate_pairs, StereoSample
+from rresm_infer.evaluation.metrics import SPARSIFICATION_FRACTIONS, remaining_epe, sparsification
 from rresm_infer.session import StereoSession
 from rresm_infer.writers import encode_outputs
 

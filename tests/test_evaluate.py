@@ -13,7 +13,7 @@ import pytest
 from click.testing import CliRunner
 
 from rresm_infer.errors import ImageError, InferenceError
-from rresm_infer.evaluate import (
+from rresm_infer.evaluation.evaluate import (
     StereoSample,
     evaluate_keyframes,
     evaluate_pairs,

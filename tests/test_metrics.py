@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from rresm_infer.metrics import (
+from rresm_infer.evaluation.metrics import (
     band_epe,
     boundary_mask,
     depth_coverage,

@@ -95,8 +95,8 @@ def test_real_pairs_change_by_runtime(shared_data):
     """The README's precision figures: OpenVINO f32 equals onnxruntime on the real pairs; bf16 moves them by
     0.047 px on Middlebury and 0.042 px on SCARED d1k1 (0.065 / 0.133 before the regression tail was carried
     centred on its mean), within issue 5's 0.1 px."""
-    from rresm_infer.quantize import disparity_change
     from rresm_infer.session import default_model_path
+    from rresm_infer.tools.quantize import disparity_change
 
     model = default_model_path()
     f32 = disparity_change(model, model, shared_data, providers="openvino")

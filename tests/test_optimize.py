@@ -1,11 +1,11 @@
-"""Graph rewrites of rresm_infer.optimize: each keeps onnxruntime's outputs (max |diff| <= 1e-4 on O(1) values)."""
+"""Graph rewrites of rresm_infer.tools.optimize: each keeps onnxruntime's outputs (max |diff| <= 1e-4 on O(1) values)."""
 import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from rresm_infer.optimize import (
+from rresm_infer.tools.optimize import (
     NARROW_TAPS_SUFFIX,
     fold_batchnorm_into_conv_transpose,
     optimize_file,

@@ -8,7 +8,7 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 pytest.importorskip("onnxruntime.quantization")
-from rresm_infer.quantize import calibration_pairs, quantize_file  # noqa: E402
+from rresm_infer.tools.quantize import calibration_pairs, quantize_file  # noqa: E402
 from rresm_infer.session import StereoSession  # noqa: E402
 
 
@@ -112,7 +112,7 @@ def _conv3d_stereo(path):
 
 
 def test_rewritten_3d_graph_quantises_with_relus_folded_and_narrow_taps_float(tmp_path):
-    from rresm_infer.optimize import NARROW_TAPS_SUFFIX, optimize_file
+    from rresm_infer.tools.optimize import NARROW_TAPS_SUFFIX, optimize_file
 
     src = _conv3d_stereo(tmp_path / "fp32.onnx")
     opt = tmp_path / "opt.onnx"
@@ -153,7 +153,7 @@ def test_calibration_method_is_recorded_and_checked(tmp_path):
 
 def test_keep_float_presets_name_real_convs():
     """Each preset fragment matches Convs of the shipped graph (a renamed layer would silently quantise them)."""
-    from rresm_infer.quantize import KEEP_FLOAT_PRESETS, keep_float_fragments
+    from rresm_infer.tools.quantize import KEEP_FLOAT_PRESETS, keep_float_fragments
 
     assert keep_float_fragments("high-res-features,/model/hfdo") == (*KEEP_FLOAT_PRESETS["high-res-features"], "/model/hfdo")
     assert keep_float_fragments("") == ()
@@ -169,7 +169,7 @@ def test_pointwise_3d_convs_that_feed_only_float_ops_stay_float():
     """A 1x1x1 Conv read only by float ops (MCA's normalisation) would be dequantised right after it: kept float.
     Not when a quantised op reads it, not for a 3x3x3 kernel, not for a 2-D 1x1 (encoder convs feeding residual
     Adds, which onnxruntime runs as QLinearAdd)."""
-    from rresm_infer.quantize import pointwise_into_float
+    from rresm_infer.tools.quantize import pointwise_into_float
 
     rng = np.random.default_rng(0)
     w = lambda name, *shape: numpy_helper.from_array(rng.standard_normal(shape).astype(np.float32), name)  # noqa: E731

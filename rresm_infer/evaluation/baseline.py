@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .errors import ImageError, RRESMError
+from ..errors import ImageError, RRESMError
 
 SGBM_FIXED_POINT = 16.0  # StereoSGBM returns int16 disparity * 16
 

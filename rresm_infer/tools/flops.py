@@ -15,8 +15,11 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-import onnx
-from onnx import numpy_helper, shape_inference
+
+from . import require_onnx
+
+onnx = require_onnx()  # without it: ModuleNotFoundError naming the extra that brings it
+numpy_helper, shape_inference = onnx.numpy_helper, onnx.shape_inference
 
 COUNTED_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm")
 

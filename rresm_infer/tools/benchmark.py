@@ -4,9 +4,9 @@
 
 Paths (rows), each through the same SDK pipeline (rectify -> pre-process -> inference -> depth):
   ort-fp32          the model on onnxruntime's CPU provider, intra-op threads = physical cores
-  ort-fp32-opt      the same weights after ``rresm_infer.optimize``, only where that rewrites something: the export
+  ort-fp32-opt      the same weights after ``rresm_infer.tools.optimize``, only where that rewrites something: the export
                     applies it, so a current model has no such row (it is for graphs exported before)
-  ort-int8          a model written by ``rresm_infer.quantize`` (only with --int8; never chosen silently; several
+  ort-int8          a model written by ``rresm_infer.tools.quantize`` (only with --int8; never chosen silently; several
                     --int8 files give one row each, ``ort-int8:<file stem>``)
   torch-fp32        PyTorch eager on the same weights (only where torch imports and the weights are known:
                     --checkpoint, or the random-weight graph this command exports itself when no model exists)
@@ -21,7 +21,7 @@ round), so that drift from other load on a shared machine hits every row alike; 
 is measured once per round in the same loop, so "fraction of matmul" compares like with like. Peak resident
 memory comes from a fresh subprocess per row and size (VmHWM, i.e. peak RSS, after building and one pair), so rows do not
 inherit each other's allocations. FLOPs: 2 x multiply-adds of Conv/ConvTranspose/MatMul/Gemm counted on the ONNX
-graph at the padded size (``rresm_infer.flops``).
+graph at the padded size (``rresm_infer.tools.flops``).
 """
 from __future__ import annotations
 
@@ -40,6 +40,8 @@ from pathlib import Path
 import click
 import cv2
 import numpy as np
+
+from . import require_export, require_onnx
 
 STAGES = ("rectify", "preprocess", "inference", "depth", "other")
 FULL_SIZES = ((512, 640), (1024, 1280))  # (height, width)
@@ -136,7 +138,7 @@ def matmul_gflops(n: int = MATMUL_N) -> float:
 
 def bench_calibration(width: int, height: int):
     """A plausible stereo endoscope calibration for this size (f = 0.8 w, 4.2 mm baseline, slight distortion)."""
-    from .calibration import StereoCalibration
+    from ..calibration import StereoCalibration
 
     f = 0.8 * width
     K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
@@ -152,7 +154,7 @@ def bench_pair(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
 
     Network latency does not depend on content; SGBM's does a little, so real tissue is used where available.
     """
-    folder = Path(__file__).resolve().parents[2] / "shared" / "data" / "scared_d1k1_raw_rectified" / "raw"
+    folder = Path(__file__).resolve().parents[3] / "shared" / "data" / "scared_d1k1_raw_rectified" / "raw"
     images = [cv2.imread(str(folder / f"{s}_Image.png")) for s in ("Left", "Right")]
     if all(i is not None for i in images):
         return tuple(cv2.resize(i, (width, height), interpolation=cv2.INTER_AREA) for i in images)  # type: ignore
@@ -188,7 +190,7 @@ def build_path(spec: RowSpec, width: int, height: int) -> Callable[[np.ndarray, 
     calibration = bench_calibration(width, height)
     if spec.kind == "sgbm":
         return _sgbm_path(calibration, width, height)
-    from .estimator import DepthEstimator
+    from ..estimator import DepthEstimator
 
     providers = spec.kind if spec.kind.startswith("openvino") else "cpu"
     # The sizes asked for are what the network runs at: no enlarging of small ones (the model's min_network_side).
@@ -204,9 +206,9 @@ def build_path(spec: RowSpec, width: int, height: int) -> Callable[[np.ndarray, 
 
 
 def _sgbm_path(calibration, width: int, height: int) -> Callable[[np.ndarray, np.ndarray], dict[str, float]]:
-    from .baseline import SGBMConfig, sgbm_disparity
-    from .depth import depth_from_disparity, valid_disparity
-    from .rectification import StereoRectifier
+    from ..evaluation.baseline import SGBMConfig, sgbm_disparity
+    from ..depth import depth_from_disparity, valid_disparity
+    from ..rectification import StereoRectifier
 
     rect = StereoRectifier(calibration, (width, height))
     config = SGBMConfig(num_disparities=192)
@@ -241,8 +243,8 @@ def timed(path: Callable[[np.ndarray, np.ndarray], dict[str, float]], left: np.n
 
 def peak_memory_mb(spec: RowSpec, width: int, height: int) -> float | None:
     """Peak RSS (MB) of a fresh process that builds the row, warms it up and runs one pair; None if it failed."""
-    cmd = [sys.executable, "-m", "rresm_infer.benchmark", "--probe", json.dumps(asdict(spec)), f"{height}x{width}"]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH")]))}
+    cmd = [sys.executable, "-m", "rresm_infer.tools.benchmark", "--probe", json.dumps(asdict(spec)), f"{height}x{width}"]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(Path(__file__).resolve().parents[2]), os.environ.get("PYTHONPATH")]))}
     try:
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=1800, env=env, check=True)
         return float(json.loads(done.stdout.strip().splitlines()[-1])["peak_rss_mb"])
@@ -418,6 +420,13 @@ def format_table(report: dict) -> str:
     return "\n".join(lines)
 
 
+def _checkout_or_usage_error(feature: str) -> None:
+    try:
+        require_export(feature, "benchmark")
+    except ModuleNotFoundError as e:
+        raise click.UsageError(str(e)) from None
+
+
 def _size(text: str) -> tuple[tuple[int, int], ...]:
     try:
         return tuple(tuple(int(v) for v in s.lower().split("x")) for s in text.split(","))  # type: ignore[misc]
@@ -435,7 +444,7 @@ _HELP = __doc__.replace("\n    rresm-bench [", "\n\b\n    rresm-bench [").replac
 @click.option("--checkpoint", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="The .pt the model was exported from: enables the torch-fp32 row.")
 @click.option("--int8", "int8", type=click.Path(exists=True, dir_okay=False, path_type=Path), multiple=True,
-              help="An int8 model from rresm_infer.quantize: adds the ort-int8 row (repeatable: one row per file, "
+              help="An int8 model from rresm_infer.tools.quantize: adds the ort-int8 row (repeatable: one row per file, "
                    "named after it).")
 @click.option("--config", default="rresm_small", show_default=True, help="Config of the random-weight graph.")
 @click.option("--sizes", callback=lambda c, p, v: _size(v) if v else None, help="HxW[,HxW...] (default 512x640,1024x1280).")
@@ -452,20 +461,24 @@ def main(model, checkpoint, int8, config, sizes, repeats, warmup, threads, no_me
         _probe(*probe)
         return
     sizes = sizes or (QUICK_SIZES if quick else FULL_SIZES)
+    require_onnx("rresm-bench")  # the FLOP count and the optimize row read the graph
     repeats = repeats or (3 if quick else 7)
     threads = threads or physical_cores()
+    if checkpoint is not None:
+        _checkout_or_usage_error("the torch-fp32 row (--checkpoint)")
     with tempfile.TemporaryDirectory(prefix="rresm-bench-") as tmp:
         workdir = Path(tmp)
         weights = "given"
         if model is None:
-            from .errors import ModelError
-            from .session import default_model_path
+            from ..errors import ModelError
+            from ..session import default_model_path
 
             try:
                 model, weights = default_model_path(), "default model"
             except ModelError:
                 if _torch_version() is None:
                     raise click.UsageError("no default model is installed and torch is absent: pass --model") from None
+                _checkout_or_usage_error("no default model is installed: pass --model; the random-weight graph")
                 model, checkpoint = random_weight_model(config, workdir)
                 weights = f"random ({config}, seed 0)"
         rows = available_rows(model, checkpoint, int8, workdir, threads)

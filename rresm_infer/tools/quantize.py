@@ -4,7 +4,7 @@
     rresm-quantize IN.onnx OUT.int8.onnx --compare-only    # the change on the real pairs only
     rresm-quantize IN.onnx IN.onnx --compare-only --provider openvino-bf16   # a runtime's precision
 
-IN is the exported float graph: the rewrites of ``rresm_infer.optimize`` (which the export already applied to the
+IN is the exported float graph: the rewrites of ``rresm_infer.tools.optimize`` (which the export already applied to the
 shipped model: then there is nothing left to rewrite) come first. After writing, it reports the mean |disparity change| (px) of OUT against IN on the real pairs of
 ../shared/data (Middlebury Motorcycle as given, the SCARED ds1 kf1 raw pair rectified by the SDK), where that folder
 exists.
@@ -19,7 +19,7 @@ calibration pairs (U8S8 is the pairing MLAS's VNNI/AMX kernels take; percentile 
 gave MinMax's). Convs with fewer than 8 outputs stay float, so do 3-D 1x1x1 Convs that only float ops read (MCA's
 input redirections: ``pointwise_into_float``), and any named in ``--keep-float`` (or by a preset of
 ``KEEP_FLOAT_PRESETS``). 3-D Convs with <= 16 input channels get their depth taps stacked on channels first
-(``rresm_infer.optimize.rewrite_conv3d_depth_concat``): MLAS's int8 kernel runs them 2-3x faster that way.
+(``rresm_infer.tools.optimize.rewrite_conv3d_depth_concat``): MLAS's int8 kernel runs them 2-3x faster that way.
 
 Calibration pairs come from ``export.synthetic.render_pair`` (numpy/OpenCV only, no torch) and are fed as the graph
 expects: RGB / 255, N x 3 x H x W float32.
@@ -30,9 +30,14 @@ import argparse
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import onnx
+
+from . import require_export, require_onnx
+
+if TYPE_CHECKING:
+    import onnx  # imported on use: rresm-quantize says in one line when it is missing
 
 
 # The SCARED camera the generator models: f ~ 1035 px at 1280 px wide.
@@ -72,6 +77,7 @@ def calibration_pairs(count: int, height: int, width: int, seed: int = 1000) -> 
     The focal length scales with the width, as when a SCARED frame is resized to it: the disparities (and with them
     the cost volume's and the regression's activations) then span the range a real frame of that size gives.
     """
+    require_export("synthetic calibration pairs", "quantize")
     from export.synthetic import render_pair  # repo-only helper; the installed SDK never needs it
 
     focal = SCARED_FOCAL_PX * width / SCARED_WIDTH_PX
@@ -109,20 +115,21 @@ def quantize_file(
     Convs with fewer than ``min_out_channels`` outputs stay float: onnxruntime's QLinearConv has no blocked kernel
     for them (the 3-D 16 -> 1 regression conv took 3x its float time), and they are the ones that write the
     disparity logits and the refinement residual, where 8 bits cost the most accuracy; so do the tap convolutions
-    ``rresm_infer.optimize`` writes for them.
+    ``rresm_infer.tools.optimize`` writes for them.
 
     Relu is quantised with Conv: the quantiser then drops a Relu that follows a Conv into the Conv's output range
     (asymmetric uint8 clips at the zero point), so Conv -> Relu -> Conv stays uint8 end to end; with Conv alone every
     such Relu was a DequantizeLinear, a float Relu and a QuantizeLinear over the whole activation.
 
     3-D Convs with <= ``depth_concat_max_in`` input channels (0: none) are first rewritten as a depth-tap Concat and
-    a (1, kh, kw) Conv (``rresm_infer.optimize.rewrite_conv3d_depth_concat``), the Slices and Concat quantised too.
+    a (1, kh, kw) Conv (``rresm_infer.tools.optimize.rewrite_conv3d_depth_concat``), the Slices and Concat quantised too.
     Convs whose name contains one of ``keep_float`` stay float (for sensitivity studies).
 
     ``calibration`` picks how activation ranges come out of the calibration pairs: ``minmax`` (over all of them),
     ``moving-average`` (the mean of each pair's min and of its max: onnxruntime's CalibMovingAverage), ``percentile`` (99.999 %) or
     ``entropy``.
     """
+    onnx = require_onnx()
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
@@ -138,7 +145,7 @@ def quantize_file(
         # Shape inference and the basic fusions first (Conv+BN folded), as onnxruntime recommends: ranges are then
         # taken on the tensors that will actually be quantised.
         pre, rewritten = Path(tmp) / "pre.onnx", Path(tmp) / "rewritten.onnx"
-        # The float rewrites first (a no-op on a graph the export or rresm_infer.optimize already rewrote).
+        # The float rewrites first (a no-op on a graph the export or rresm_infer.tools.optimize already rewrote).
         onnx.save(optimize_model(onnx.load(str(src)))[0], str(rewritten))
         quant_pre_process(str(rewritten), str(pre), skip_symbolic_shape=True)
         graph = onnx.load(str(pre))
@@ -192,7 +199,8 @@ def stack_depth_taps_in_uint8(model: onnx.ModelProto) -> int:
     already comes out of a DequantizeLinear with those), a Pad with the zero point, uint8 Slices and Concat, and the
     Concat's DequantizeLinear in front of the Conv, which onnxruntime then fuses into a QLinearConv.
     """
-    from onnx import helper, numpy_helper
+    onnx = require_onnx()
+    helper, numpy_helper = onnx.helper, onnx.numpy_helper
 
     from .optimize import DEPTH_CONCAT_SUFFIX, DEPTH_PAD_SUFFIX, DEPTH_TAP_SUFFIX
 
@@ -341,7 +349,7 @@ def disparity_change(reference: str | Path, candidate: str | Path, data: Path, p
     reference on onnxruntime's CPU provider, the candidate on ``providers`` (e.g. ``"openvino-bf16"``: the same
     file then measures a runtime's precision); pixels count where the reference's disparity is valid.
     """
-    from .estimator import DepthEstimator
+    from ..estimator import DepthEstimator
 
     rows = []
     for name, left, right, calib in real_pairs(data):
@@ -370,12 +378,17 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--keep-float", default="",
                    help="comma-separated name fragments of Convs to keep float, or a preset: "
                         + ", ".join(KEEP_FLOAT_PRESETS))
-    p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
+    p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[3] / "shared" / "data")
     p.add_argument("--compare-only", action="store_true", help="do not quantise; compare DST against SRC")
     p.add_argument("--provider", default="cpu",
                    help="run DST on this provider for the comparison (SRC always on cpu), e.g. openvino-bf16")
     args = p.parse_args(argv)
-    if not args.compare_only:
+    if not args.compare_only:  # --compare-only runs both models through the runtime alone: no onnx, no checkout
+        require_onnx("rresm-quantize")
+        try:
+            require_export("synthetic calibration pairs", "quantize")
+        except ModuleNotFoundError as e:
+            p.exit(2, f"rresm-quantize: {e}\n")
         h, w = (int(v) for v in args.size.lower().split("x"))
         quantize_file(args.src, args.dst, args.pairs, (h, w), tuple(args.ops.split(",")), args.min_out_channels,
                       args.depth_concat_max_in, keep_float_fragments(args.keep_float),

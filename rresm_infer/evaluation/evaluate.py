@@ -31,18 +31,18 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from ..cli import PROVIDERS, OneLineErrors, check_alpha
+from ..depth import depth_from_disparity, valid_disparity
+from ..errors import ImageError, InferenceError, RRESMError
+from ..formats import (DISPARITY_SUFFIXES, IMAGE_SUFFIXES, PNG_SCALE, atomic_write, list_folder_pairs, read_disparity,
+                       read_uint16_png)
+from ..images import load_image
 from .baseline import SGBMConfig, sgbm_disparity, sgbm_with_confidence
-from .cli import PROVIDERS, OneLineErrors, check_alpha
-from .depth import depth_from_disparity, valid_disparity
-from .errors import ImageError, InferenceError, RRESMError
-from .formats import (DISPARITY_SUFFIXES, IMAGE_SUFFIXES, PNG_SCALE, atomic_write, list_folder_pairs, read_disparity,
-                      read_uint16_png)
-from .images import load_image
 from .metrics import (DEFAULT_MAX_DISPARITY, DisparityMetrics, band_epe, boundary_mask, depth_coverage, depth_mae,
                       disparity_metrics, disparity_report, scared_mae, sparsification)
 
 if TYPE_CHECKING:
-    from .estimator import DepthEstimator
+    from ..estimator import DepthEstimator
 
 # (left BGR uint8 HxWx3, right BGR uint8 HxWx3) -> left-view disparity float HxW in px, NaN / <= 0 = no answer, or
 # (disparity, confidence HxW: higher = more trusted) for a method whose errors the confidence is scored on
@@ -219,7 +219,7 @@ def _split(out: object) -> tuple[np.ndarray, np.ndarray | None]:
 
 def confidence_columns(disparity: np.ndarray, confidence: np.ndarray | None, gt: np.ndarray,
                        max_disparity: float) -> dict[str, float]:
-    """``ause`` (px) and ``epe_keep50_ratio`` of :func:`rresm_infer.metrics.sparsification` over all GT pixels;
+    """``ause`` (px) and ``epe_keep50_ratio`` of :func:`rresm_infer.evaluation.metrics.sparsification` over all GT pixels;
     NaN for a method without a confidence, so every row has the same columns."""
     if confidence is None:
         return {"ause": math.nan, "epe_keep50_ratio": math.nan}
@@ -239,9 +239,9 @@ def evaluate_pairs(
     in that order.
 
     Each row holds ``pair``, ``method``, ``scale``, ``seconds`` (the predictor's wall time), the metrics of
-    :func:`rresm_infer.metrics.disparity_report` over all GT pixels and, as ``noc_*``, over non-occluded ones, the
-    EPE per GT disparity band (``epe_d0_8`` ... ``epe_d64_``, :func:`rresm_infer.metrics.band_epe`) and ``epe_edge``,
-    the EPE within 2 px of a GT disparity jump (:func:`rresm_infer.metrics.boundary_mask`), and for a predictor
+    :func:`rresm_infer.evaluation.metrics.disparity_report` over all GT pixels and, as ``noc_*``, over non-occluded ones, the
+    EPE per GT disparity band (``epe_d0_8`` ... ``epe_d64_``, :func:`rresm_infer.evaluation.metrics.band_epe`) and ``epe_edge``,
+    the EPE within 2 px of a GT disparity jump (:func:`rresm_infer.evaluation.metrics.boundary_mask`), and for a predictor
     that returns a confidence ``ause`` and ``epe_keep50_ratio`` (:func:`confidence_columns`; NaN otherwise).
     """
     rows: list[Row] = []
@@ -325,7 +325,7 @@ def format_table(summary: Mapping[str, Mapping[str, float | int]],
 
 def sgbm_predictors(config: SGBMConfig = SGBMConfig()) -> dict[str, Predictor]:
     """The classical references: SGBM with holes filled (dense, comparable with the model), with its left-right
-    check as the confidence (:func:`rresm_infer.baseline.left_right_confidence`), and raw SGBM."""
+    check as the confidence (:func:`rresm_infer.evaluation.baseline.left_right_confidence`), and raw SGBM."""
     return {
         "sgbm_filled": lambda left, right: sgbm_with_confidence(left, right, config),
         "sgbm_raw": lambda left, right: sgbm_disparity(left, right, config),
@@ -335,7 +335,7 @@ def sgbm_predictors(config: SGBMConfig = SGBMConfig()) -> dict[str, Predictor]:
 def model_predictor(model: Path, providers: str = "auto", min_network_side: int | None = None) -> Predictor:
     """The RRESM model through the runtime's estimator, on already rectified pairs (no calibration): its disparity
     and, where the graph has one, its confidence."""
-    from .estimator import DepthEstimator  # imported here: SGBM-only use needs no onnxruntime session stack
+    from ..estimator import DepthEstimator  # imported here: SGBM-only use needs no onnxruntime session stack
 
     estimator = DepthEstimator(model=model, calibration=None, providers=providers, min_network_side=min_network_side)
 
@@ -467,7 +467,7 @@ def keyframe_predictors(
     SCARED ships a calibration per keyframe, equal within a dataset; the estimator (and its session) is rebuilt
     only when the file's content changes, and only the latest is kept, so memory stays at one model.
     """
-    from .estimator import DepthEstimator  # imported here: the disparity-only path needs no session stack
+    from ..estimator import DepthEstimator  # imported here: the disparity-only path needs no session stack
 
     last: tuple[bytes, Mapping[str, DepthPredictor]] | None = None
 
@@ -569,7 +569,7 @@ def main(data: tuple[Path, ...], model: Path | None, max_disparity: float, limit
     provider = providers_alias or provider
     depth_png_scale = float(depth_png_scale)
     if model is None:
-        from .session import default_model_path
+        from ..session import default_model_path
 
         model = default_model_path(provider)
     sgbm_config = SGBMConfig()

@@ -1,6 +1,6 @@
 """Graph rewrites that make an RRESM ONNX graph faster on onnxruntime's CPU provider, with the same outputs.
 
-    python -m rresm_infer.optimize IN.onnx OUT.onnx [--verify HxW]
+    python -m rresm_infer.tools.optimize IN.onnx OUT.onnx [--verify HxW]
 
 What it rewrites, in order (each keeps the multiply-adds' operands, only the summation order differs: float
 rounding, ~1e-6 relative; ``--verify`` prints the disparity difference):
@@ -19,7 +19,7 @@ rounding, ~1e-6 relative; ``--verify`` prints the disparity difference):
    nearly all of its time (~7 GFLOP/s); the rewrite needs a 3x im2col (~1.7x faster on that node).
 
 ``rewrite_conv3d_depth_concat`` (stack a 3-D Conv's depth taps on channels) is for the int8 graph only and is applied
-by ``rresm_infer.quantize``; in float it is slower.
+by ``rresm_infer.tools.quantize``; in float it is slower.
 
 ``export.export_onnx`` applies ``optimize_model`` to every graph it writes (the shipped model carries the rewrites,
 recorded in its ``graph_rewrites`` metadata); this command is for graphs exported before that, and a second run
@@ -34,8 +34,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-import onnx
-from onnx import helper, numpy_helper
+
+from . import require_onnx
+
+# Run as a command without onnx: one line naming the extra, exit 2 (imported: ModuleNotFoundError saying the same).
+onnx = require_onnx("python -m rresm_infer.tools.optimize" if __name__ == "__main__" else None)
+helper, numpy_helper = onnx.helper, onnx.numpy_helper
 
 
 def _replace_nodes(graph: onnx.GraphProto, nodes: list[onnx.NodeProto], added: list[onnx.TensorProto]) -> None:
@@ -244,7 +248,7 @@ def rewrite_conv_transpose(model: onnx.ModelProto, min_rank: int = 3) -> tuple[o
 
 
 # Name suffix of the tap convolutions written by ``rewrite_narrow_conv3d``: their outputs are partial sums, not
-# activations, so ``rresm_infer.quantize`` keeps them float like the narrow convolution they replace.
+# activations, so ``rresm_infer.tools.quantize`` keeps them float like the narrow convolution they replace.
 NARROW_TAPS_SUFFIX = "_narrow_taps"
 _END = np.iinfo(np.int64).max
 
@@ -310,7 +314,7 @@ def rewrite_narrow_conv3d(model: onnx.ModelProto, max_out_channels: int = 8) -> 
     return _rewrite_each(model, "Conv", replace)
 
 
-# Name suffixes of the nodes written by ``rewrite_conv3d_depth_concat`` (``rresm_infer.quantize`` quantises the Slices
+# Name suffixes of the nodes written by ``rewrite_conv3d_depth_concat`` (``rresm_infer.tools.quantize`` quantises the Slices
 # and the Concat, so the stacking runs on uint8, and leaves the Pad float).
 DEPTH_PAD_SUFFIX, DEPTH_TAP_SUFFIX, DEPTH_CONCAT_SUFFIX = "_depth_pad", "_depth_tap", "_depth_concat"
 

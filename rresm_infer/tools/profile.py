@@ -1,11 +1,11 @@
 """Where an RRESM graph spends its time on onnxruntime: the per-node profile, grouped by op type and by model part.
 
-    python -m rresm_infer.profile MODEL.onnx [--size 512x640] [--runs 3] [--threads N]
+    python -m rresm_infer.tools.profile MODEL.onnx [--size 512x640] [--runs 3] [--threads N]
 
 Parts are read off the exporter's node names (``/model/<module>/...``): feature net, cost volume (the loop of
 slice-multiply-sum sits directly in RRESM.forward), 3-D hourglass convs, MCA/Mamba2, regression head, HFDO, and
 "layout" for onnxruntime's own NCHWc reorders. Each Conv-like node's GFLOP/s joins the profile with
-``rresm_infer.flops`` (nodes onnxruntime fused or renamed keep their share under their op type).
+``rresm_infer.tools.flops`` (nodes onnxruntime fused or renamed keep their share under their op type).
 """
 from __future__ import annotations
 
@@ -16,6 +16,8 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+
+from . import require_onnx
 
 # Node-name prefixes of each part, after an optional "/model" (graphs traced through RRESM.forward have it, those
 # traced through forward_with_confidence do not).
@@ -106,6 +108,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
+    require_onnx("python -m rresm_infer.tools.profile")
     out = []
     for s in args.size.split(","):
         h, w = (int(v) for v in s.lower().split("x"))
