@@ -10,6 +10,7 @@ confidence), written where the model has a confidence output.
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import cv2
@@ -21,8 +22,75 @@ from .estimator import StereoResult
 from .formats import check_output_folder, encode_uint16_png, write_all_or_nothing
 from .images import convert_color_order
 
-_BAR_WIDTH = 90  # colour bar + tick labels to the right of the depth image
-_TICKS = 5
+# The colour map's legend, to the right of the depth image (bar, ticks, unit) and below it (what the colours mean).
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+_INK = (0, 0, 0)
+_MARGIN = 4  # px around the legend and between text boxes
+_BAR_GAP, _BAR_WIDTH, _TICK_LENGTH = 6, 16, 5
+_MAX_TICKS = 5
+LEGEND_LINES = ("colours: 2-98 % range", "black: no valid depth")
+
+
+@dataclasses.dataclass(frozen=True)
+class Label:
+    """One text of the legend: cv2.putText's text, origin (bottom-left of the text) and font scale."""
+
+    text: str
+    org: tuple[int, int]
+    scale: float
+
+    def box(self) -> tuple[int, int, int, int]:
+        """(x0, y0, x1, y1), exclusive ends: the area cv2.getTextSize says the text covers, descenders included."""
+        (tw, th), base = cv2.getTextSize(self.text, _FONT, self.scale, 1)
+        x, y = self.org
+        return x, y - th, x + tw, y + base
+
+    def draw(self, canvas: np.ndarray) -> None:
+        cv2.putText(canvas, self.text, self.org, _FONT, self.scale, _INK, 1, cv2.LINE_AA)
+
+
+@dataclasses.dataclass(frozen=True)
+class LegendLayout:
+    """Where each part of the colour map picture goes, computed from the text sizes so no two texts overlap."""
+
+    size: tuple[int, int]  # (height, width) of the whole picture
+    bar: tuple[int, int, int, int]  # x0, y0, x1, y1 of the colour bar, exclusive ends
+    ticks: tuple[tuple[int, Label], ...]  # (row of the tick mark, its value) from near (top) to far
+    labels: tuple[Label, ...]  # the unit above the bar, then the legend lines under the picture
+
+    def texts(self) -> tuple[Label, ...]:
+        return tuple(label for _, label in self.ticks) + self.labels
+
+
+def legend_layout(height: int, width: int, lo: float, hi: float) -> LegendLayout:
+    """Layout for a ``height`` x ``width`` depth image whose colours span ``lo``..``hi`` mm.
+
+    The picture grows beyond the image where the legend needs room: to the right for the widest tick value, down for
+    a bar with two ticks at least and for the legend lines.
+    """
+    scale = max(0.35, min(0.5, height / 600))
+    (_, th), base = cv2.getTextSize("0", _FONT, scale, 1)
+    line = th + base + _MARGIN  # one text box and the gap to the next
+    bar_x = width + _BAR_GAP
+    text_x = bar_x + _BAR_WIDTH + _TICK_LENGTH + 2
+    # A tick's value is centred on its row: its box reaches th/2 above it and th/2 + base below.
+    unit = Label("mm", (text_x, _MARGIN + th), scale)
+    top = unit.box()[3] + _MARGIN + th - th // 2
+    body = max(height, top + line + th // 2 + base + _MARGIN)  # room for two ticks at the least
+    bottom = body - (th // 2 + base + _MARGIN)
+    count = int(max(2, min(_MAX_TICKS, 1 + (bottom - top) // line)))
+    values = np.linspace(lo, hi, count)
+    step = float(hi - lo) / (count - 1)
+    decimals = 0 if step >= 1 else 1 if step >= 0.1 else 2  # ticks that differ must read differently
+    ticks = []
+    for i, value in enumerate(values):
+        y = int(round(top + i * (bottom - top) / (count - 1)))
+        ticks.append((y, Label(f"{value:.{decimals}f}", (text_x, y + th // 2), scale)))
+    lines = tuple(Label(text, (_MARGIN, body + _MARGIN + th + i * line), scale) for i, text in enumerate(LEGEND_LINES))
+    right = max(label.box()[2] for label in (unit, *(t for _, t in ticks), *lines)) + _MARGIN
+    total_h = lines[-1].box()[3] + _MARGIN
+    return LegendLayout((total_h, max(right, width)), (bar_x, top, bar_x + _BAR_WIDTH, bottom + 1), tuple(ticks),
+                        (unit, *lines))
 
 
 def encode_image(suffix: str, image: np.ndarray) -> bytes:
@@ -42,7 +110,9 @@ def depth_range(depth: np.ndarray) -> tuple[float, float]:
 
 
 def colorize_depth(depth: np.ndarray, colormap: int = cv2.COLORMAP_TURBO) -> np.ndarray:
-    """BGR uint8 picture of the depth (near = red, far = blue), invalid black, with a colour bar labelled in mm."""
+    """BGR uint8 picture of the depth (near = red, far = blue), invalid black, with a colour bar labelled in mm and
+    a legend saying that the colours span the 2-98 % range and that black is no valid depth. The depth image is
+    the picture's top-left ``depth.shape``; the legend takes the rest (:func:`legend_layout`)."""
     h, w = depth.shape
     lo, hi = depth_range(depth)
     finite = np.isfinite(depth)
@@ -51,22 +121,16 @@ def colorize_depth(depth: np.ndarray, colormap: int = cv2.COLORMAP_TURBO) -> np.
     picture = cv2.applyColorMap(level, colormap)
     picture[~finite] = 0
 
-    canvas = np.full((h, w + _BAR_WIDTH, 3), 255, dtype=np.uint8)
-    canvas[:, :w] = picture
-    top, bottom = min(20, h // 8), max(h - min(20, h // 8), 1)
-    ramp = np.linspace(255, 0, max(bottom - top, 1)).astype(np.uint8)[:, None]
-    bar = cv2.applyColorMap(np.repeat(ramp, 16, axis=1), colormap)
-    canvas[top:bottom, w + 6 : w + 22] = bar[: bottom - top]
-    font_scale = max(0.3, min(0.5, h / 600))
-    for i in range(_TICKS):
-        frac = i / (_TICKS - 1)
-        y = int(round(top + frac * (bottom - top - 1)))
-        value = lo + frac * (hi - lo)
-        cv2.line(canvas, (w + 22, y), (w + 27, y), (0, 0, 0), 1)
-        cv2.putText(canvas, f"{value:.0f}", (w + 29, y + 4), cv2.FONT_HERSHEY_SIMPLEX, font_scale, (0, 0, 0), 1,
-                    cv2.LINE_AA)
-    cv2.putText(canvas, "mm", (w + 29, max(top - 6, 10)), cv2.FONT_HERSHEY_SIMPLEX, font_scale, (0, 0, 0), 1,
-                cv2.LINE_AA)
+    layout = legend_layout(h, w, lo, hi)
+    canvas = np.full((*layout.size, 3), 255, dtype=np.uint8)
+    canvas[:h, :w] = picture
+    x0, y0, x1, y1 = layout.bar
+    ramp = np.linspace(255, 0, y1 - y0).astype(np.uint8)[:, None]
+    canvas[y0:y1, x0:x1] = cv2.applyColorMap(np.repeat(ramp, x1 - x0, axis=1), colormap)
+    for y, label in layout.ticks:
+        cv2.line(canvas, (x1, y), (x1 + _TICK_LENGTH, y), _INK, 1)
+    for label in layout.texts():
+        label.draw(canvas)
     return canvas
 
 

@@ -41,8 +41,8 @@ def test_files_and_their_content(result, tmp_path):
     np.testing.assert_array_equal(rect, result.rectified_left)
 
     color = cv2.imread(str(out / "pair_depth_color.png"))
-    assert color.shape[0] == 32 and color.shape[1] > 48  # image + colour bar
-    np.testing.assert_array_equal(color[:, :48][~result.valid], 0)
+    assert color.shape[0] > 32 and color.shape[1] > 48  # image + colour bar to the right, legend lines below
+    np.testing.assert_array_equal(color[:32, :48][~result.valid], 0)
 
 
 def parse_ply(data: bytes):
@@ -140,3 +140,58 @@ def test_atomic_write_failing_midway_leaves_the_old_file_and_no_temp(tmp_path, m
         formats.atomic_write(target, b"new" * 1000)
     assert target.read_bytes() == b"old complete file"
     assert sorted(os.listdir(tmp_path)) == ["depth.png"]
+
+
+def _ink(label, shape) -> np.ndarray:
+    """The pixels cv2.putText draws for one legend text, alone on a blank canvas."""
+    mask = np.zeros(shape, np.uint8)
+    cv2.putText(mask, label.text, label.org, cv2.FONT_HERSHEY_SIMPLEX, label.scale, 255, 1, cv2.LINE_AA)
+    return mask > 0
+
+
+def _disjoint(a, b) -> bool:
+    ax0, ay0, ax1, ay1 = a
+    bx0, by0, bx1, by1 = b
+    return ax1 <= bx0 or bx1 <= ax0 or ay1 <= by0 or by1 <= ay0
+
+
+@pytest.mark.parametrize("h, w, lo, hi", [
+    (32, 48, 30.0, 80.0),  # smaller than the legend: the picture grows for it
+    (60, 100, 30.0, 80.0),
+    (497, 741, 2500.0, 12000.0),  # Middlebury depths: five-digit ticks
+    (1024, 1280, 50.0, 50.4),  # a flat scene: ticks need decimals to differ
+    (8, 8, 0.0, 1.0),
+])
+def test_legend_texts_do_not_overlap(h, w, lo, hi):
+    """Every text of the colour map (unit, ticks, legend lines) in its own getTextSize box and its own ink, no two
+    touching, none on the depth image or the bar, all inside the picture; and the picture draws them there."""
+    from rresm_infer.writers import LEGEND_LINES, legend_layout
+
+    depth = np.tile(np.linspace(lo, hi, w, dtype=np.float32), (h, 1))
+    depth[0, 0] = np.nan
+    layout = legend_layout(h, w, *depth_range(depth))
+    pic = colorize_depth(depth)
+    assert pic.shape[:2] == layout.size and pic.shape[0] >= h and pic.shape[1] > w
+    texts = layout.texts()
+    assert [t.text for t in layout.labels] == ["mm", *LEGEND_LINES]
+    assert any("2-98 %" in t for t in LEGEND_LINES) and "black: no valid depth" in LEGEND_LINES
+    tick_texts = [label.text for _, label in layout.ticks]
+    assert len(tick_texts) >= 2 and len(set(tick_texts)) == len(tick_texts)  # ticks that read differently
+    boxes = [t.box() for t in texts]
+    inks = [_ink(t, pic.shape[:2]) for t in texts]
+    for i, box in enumerate(boxes):
+        x0, y0, x1, y1 = box
+        assert 0 <= x0 and 0 <= y0 and x1 <= pic.shape[1] and y1 <= pic.shape[0], (texts[i].text, box)
+        assert _disjoint(box, (0, 0, w, h)) and _disjoint(box, layout.bar), texts[i].text
+        assert inks[i].any() and (pic[inks[i]].max(axis=1) < 200).mean() > 0.5  # drawn dark where it says
+        for j in range(i):
+            assert _disjoint(box, boxes[j]), (texts[i].text, texts[j].text)
+            grown = cv2.dilate(inks[i].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+            assert not (grown & inks[j]).any(), (texts[i].text, texts[j].text)
+    # The top tick is the near end (2nd percentile) beside the bar's red top, the bottom one the far end.
+    lo_p, hi_p = depth_range(depth)
+    assert float(tick_texts[0]) == pytest.approx(lo_p, abs=0.5 * 10 ** -len(tick_texts[0].partition(".")[2]))
+    assert float(tick_texts[-1]) == pytest.approx(hi_p, abs=0.5 * 10 ** -len(tick_texts[-1].partition(".")[2]))
+    x0, y0, x1, y1 = layout.bar
+    top, bottom = pic[y0, (x0 + x1) // 2].astype(int), pic[y1 - 1, (x0 + x1) // 2].astype(int)
+    assert top[2] > top[0] and bottom[0] > bottom[2]
