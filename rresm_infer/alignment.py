@@ -15,13 +15,26 @@ say so: a result whose alignment could not be checked must not read like one tha
 The same tracks give the horizontal disparity dx = x_left - x_right, positive for a left and right in order. Mostly
 negative dx means the views are swapped (the network then still returns a smooth map, ~40 % too near on SCARED);
 |dx| and |dy| both ~0 on nearly every track means the two views are the same picture.
+
+Raw views swapped under a calibration whose principal points lie far apart can still give positive dx: SCARED
+dataset 1's differ by 91 px, so a swap maps d to ~183 - d. Then the calibration itself is the witness, when its
+cameras differ: the tracks are carried back onto the raw images (exactly, through each camera's rectifying
+rotation, distortion and intrinsics) and rectified the other way round, image A with camera 2's model and B with
+camera 1's. A calibration that fits the views far better that way round (rows that agree there, disagree as given)
+says the views are swapped. Where the two cameras' models differ too little to move the rows (identical cameras,
+rectified inputs, SCARED dataset 1, whose swap changes |dy| by 0.01 px) the two orders measure the same and this
+says nothing; without a calibration it is not measured.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
+
+if TYPE_CHECKING:
+    from .rectification import StereoRectifier
 
 DEFAULT_THRESHOLD_PX = 2.0
 DEFAULT_MIN_MATCHES = 20
@@ -40,6 +53,15 @@ _SWAP_NOISE_PX = 0.5  # input pixels; |dx| below this is "no motion", neither si
 # except at infinity; the same frame twice (or a right view that is a copy of the left) has none.
 SAME_FRACTION = 0.9
 _SAME_PX = 0.25
+# Swapped, from the calibration's fit: rectified as given the rows disagree by at least SWAP_FIT_MIN_PX (median |dy|)
+# and by over SWAP_FIT_FACTOR times what the same tracks give rectified the other way round, which must itself pass
+# threshold_px with forward disparities. Correctly ordered pairs with a good calibration track at 0.14-0.51 px
+# (the sample 0.14, the Hamlyn phantom 0.48, SCARED d1k1 raw 0.51), so the floor keeps tracking noise from ever
+# counting; the Hamlyn phantom swapped gives 19.1 px as given against 0.44 px the other way round (43x).
+SWAP_FIT_MIN_PX = 1.0
+SWAP_FIT_FACTOR = 3.0
+# undistortPoints iterates 5 times by default and does not converge under strong distortion
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-6)
 
 
 @dataclass(frozen=True)
@@ -54,6 +76,10 @@ class AlignmentCheck:
     median_dx_px: float | None = None  # dx = x_left - x_right: the tracks' disparity, positive for an ordered pair
     negative_dx_fraction: float | None = None  # share of tracks with dx < -0.5 px (moving the wrong way)
     static_fraction: float | None = None  # share of tracks with |dx| and |dy| under 0.25 px (no disparity at all)
+    # The same tracks rectified the other way round (raw image A with camera 2's model, B with camera 1's): median
+    # |dy| and median dx there. None without a calibration (rectified inputs) or with too few tracks.
+    other_order_abs_dy_px: float | None = None
+    other_order_dx_px: float | None = None
 
     @property
     def misaligned(self) -> bool | None:
@@ -64,10 +90,24 @@ class AlignmentCheck:
 
     @property
     def swapped(self) -> bool | None:
-        """True: most tracks move the wrong way, the left and right views look swapped; None: too few tracks."""
+        """True: most tracks move the wrong way, or the calibration fits the views far better the other way round
+        (:attr:`fits_swapped`); the left and right views look swapped. None: too few tracks."""
         if self.negative_dx_fraction is None:
             return None
-        return self.negative_dx_fraction > SWAPPED_FRACTION
+        return self.negative_dx_fraction > SWAPPED_FRACTION or bool(self.fits_swapped)
+
+    @property
+    def fits_swapped(self) -> bool | None:
+        """True: rectified the other way round the rows agree, as given they disagree (SWAP_FIT_MIN_PX,
+        SWAP_FIT_FACTOR); None: no calibration to refit, or too few tracks."""
+        if self.median_abs_dy_px is None or self.other_order_abs_dy_px is None or self.other_order_dx_px is None:
+            return None
+        return (
+            self.median_abs_dy_px >= SWAP_FIT_MIN_PX
+            and self.median_abs_dy_px > SWAP_FIT_FACTOR * self.other_order_abs_dy_px
+            and self.other_order_abs_dy_px <= self.threshold_px
+            and self.other_order_dx_px > 0
+        )
 
     @property
     def identical(self) -> bool | None:
@@ -83,8 +123,15 @@ class AlignmentCheck:
                 f"alignment not verifiable: only {self.matches} features could be tracked between the views "
                 f"(need {self.min_matches}); the calibration and the left/right order are unchecked",
             )
-        found = [self.warning()]
-        if self.swapped:
+        if self.fits_swapped:
+            # The rows disagree because of the order, not the calibration: say that instead of "does not fit".
+            found = [
+                "views look swapped: the calibration fits them better the other way round (median vertical error "
+                f"{self.median_abs_dy_px:.1f} px vs {self.other_order_abs_dy_px:.1f} px); depth is wrong"
+            ]
+        else:
+            found = [self.warning()]
+        if self.swapped and not self.fits_swapped:
             found.append(
                 f"left and right look swapped: {self.negative_dx_fraction:.0%} of {self.matches} matched features "
                 f"lie further right in the left view (median disparity {self.median_dx_px:+.1f} px); depth is wrong"
@@ -116,6 +163,7 @@ class AlignmentCheck:
             "median_dx_px": _rounded(self.median_dx_px),
             "swapped": self.swapped,
             "identical": self.identical,
+            "other_order_median_abs_dy_px": _rounded(self.other_order_abs_dy_px),
         }
 
 
@@ -166,8 +214,13 @@ def check_alignment(
     threshold_px: float = DEFAULT_THRESHOLD_PX,
     min_matches: int = DEFAULT_MIN_MATCHES,
     max_width: int = DEFAULT_MAX_WIDTH,
+    rectifier: StereoRectifier | None = None,
 ) -> AlignmentCheck:
-    """Measure vertical misalignment of a rectified uint8 pair; ``valid`` marks left pixels with image content."""
+    """Measure vertical misalignment of a rectified uint8 pair; ``valid`` marks left pixels with image content.
+
+    ``rectifier``: the one that rectified the pair from raw images; with it the tracks are also rectified the other
+    way round (``other_order_abs_dy_px``), which tells swapped raw views where the two cameras' models differ.
+    """
     h, w = left.shape[:2]
     scale = min(1.0, max_width / w)
     size = (max(1, round(w * scale)), max(1, round(h * scale)))
@@ -198,9 +251,49 @@ def check_alignment(
         return AlignmentCheck(None, None, matches, threshold_px, min_matches)
     dx = (start[kept, 0] - ahead[kept, 0]) / scale
     dy = (start[kept, 1] - ahead[kept, 1]) / scale
+    other_dy = other_dx = None
+    if rectifier is not None and matches > 0:
+        # Pixel centres of the scaled copy back to input pixels, per axis (the sizes were rounded).
+        to_input = np.array([w / size[0], h / size[1]])
+        left_px, right_px = ((p[kept] + 0.5) * to_input - 0.5 for p in (start, ahead))
+        other_dy, other_dx = other_order_residuals(left_px, right_px, rectifier)
     return AlignmentCheck(
         float(np.median(np.abs(dy))), float(np.median(dy)), matches, threshold_px, min_matches,
         median_dx_px=float(np.median(dx)),
         negative_dx_fraction=float(np.mean(dx < -_SWAP_NOISE_PX)),
         static_fraction=float(np.mean((np.abs(dx) < _SAME_PX) & (np.abs(dy) < _SAME_PX))),
+        other_order_abs_dy_px=other_dy,
+        other_order_dx_px=other_dx,
     )
+
+
+def other_order_residuals(
+    left_px: np.ndarray, right_px: np.ndarray, rectifier: StereoRectifier
+) -> tuple[float, float]:
+    """(median |dy|, median dx) of matched rectified points when the raw views are rectified the other way round.
+
+    ``left_px``/``right_px`` (N x 2, input pixels) are matches in the rectified left and right views. Each point is
+    carried back exactly onto its raw image (A: the left input, B: the right), then A is rectified with camera 2's
+    model and B with camera 1's; B is then the left view, so dy = y_B - y_A and dx = x_B - x_A.
+    """
+    c, r = rectifier.calibration, rectifier
+    raw_a = _to_raw(left_px, c.K1, c.D1, r.R1, r.P1)
+    raw_b = _to_raw(right_px, c.K2, c.D2, r.R2, r.P2)
+    a = _rectified(raw_a, c.K2, c.D2, r.R2, r.P2)
+    b = _rectified(raw_b, c.K1, c.D1, r.R1, r.P1)
+    return float(np.median(np.abs(b[:, 1] - a[:, 1]))), float(np.median(b[:, 0] - a[:, 0]))
+
+
+def _to_raw(points: np.ndarray, K: np.ndarray, D: np.ndarray, rotation: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Rectified pixels -> the raw (distorted) pixels they were sampled from, as initUndistortRectifyMap maps them."""
+    rays = np.column_stack([(points[:, 0] - P[0, 2]) / P[0, 0], (points[:, 1] - P[1, 2]) / P[1, 1],
+                            np.ones(len(points))])
+    # Rows times the rectifying rotation: each ray turned back by its transpose into the camera's own frame.
+    raw, _ = cv2.projectPoints(rays @ rotation, np.zeros(3), np.zeros(3), K, D)
+    return raw.reshape(-1, 2)
+
+
+def _rectified(points: np.ndarray, K: np.ndarray, D: np.ndarray, rotation: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Raw pixels -> rectified pixels of this camera model."""
+    out = cv2.undistortPoints(points.reshape(-1, 1, 2), K, D, R=rotation, P=P, criteria=_UNDISTORT_CRITERIA)
+    return out.reshape(-1, 2)
