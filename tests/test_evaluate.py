@@ -15,10 +15,13 @@ from click.testing import CliRunner
 from rresm_infer.errors import ImageError, InferenceError
 from rresm_infer.evaluation.evaluate import (
     StereoSample,
+    depth_png_scales,
     evaluate_keyframes,
     evaluate_pairs,
+    evaluate_sequences,
     find_keyframes,
     find_pairs,
+    find_sequences,
     format_table,
     keyframe_predictors,
     load_keyframe,
@@ -32,6 +35,7 @@ from rresm_infer.evaluation.evaluate import (
     sgbm_predictors,
     summarize,
     summarize_keyframes,
+    summarize_sequences,
     write_results,
 )
 from rresm_infer.formats import write_pfm, write_uint16_png
@@ -371,6 +375,198 @@ def test_cli_on_scared_keyframes(scared_root, constant_model, tmp_path):
     assert summary["kind"] == "scared" and summary["alpha"] == -1.0
     assert summary["methods"]["model"]["depth_mae_mm"] == pytest.approx(9.0625, abs=1e-4)
     assert "MAE mm" in result.output and "sgbm_filled" in result.output
+
+
+# --- SCARED sequences: every frame with GT of a keyframe's interpolated sequence (the toolkit's and papers' protocol)
+
+
+def write_sequence(folder: Path, frames: list[tuple[int, np.ndarray]], baseline_mm: float | None) -> Path:
+    """left/ right/ depthmap/ frames 000000, 000001, ... of the toy scene (disparity SHIFT), GT Z as the toolkit's
+    uint16 PNG at mm x 128 (0 = unknown); the calibration beside them unless ``baseline_mm`` is None (already
+    there: a keyframe folder the toolkit extracted into)."""
+    for side in ("left", "right", "depthmap"):
+        (folder / side).mkdir(parents=True, exist_ok=True)
+    if baseline_mm is not None:
+        write_scared_calibration(folder / "endoscope_calibration.yaml", baseline_mm)
+    for i, (seed, z) in enumerate(frames):
+        left, right, _ = shifted_pair(seed)
+        cv2.imwrite(str(folder / "left" / f"{i:06d}.png"), left)
+        cv2.imwrite(str(folder / "right" / f"{i:06d}.png"), right)
+        write_uint16_png(folder / "depthmap" / f"{i:06d}.png", z, scale=128)
+    return folder
+
+
+@pytest.fixture
+def sequence_root(tmp_path) -> Path:
+    """Three keyframes; the toy model answers Z = 60 * B / 10 mm, and the 10 leftmost columns (no match) cost the
+    full GT each (see scared_root):
+
+    - dataset_8/keyframe_1 (B = 4 mm, Z_pred 24 mm; a release keyframe folder the toolkit extracted its sequence
+      into, so it holds Left_Image.png and its tiff too): frame 0 GT 30 mm on rows 12..47 -> (10 * 30 + 150 * 6) /
+      160 = 7.5 mm; frame 1 GT 24 mm everywhere -> 10 * 24 / 160 = 1.5 mm; frame 2 GT on 100 px (1.3 %): skipped.
+      Keyframe mean (7.5 + 1.5) / 2 = 4.5 mm. A left/right frame 3 without a depth map is not part of the GT sequence.
+    - dataset_8/keyframe_2 (B = 5 mm, Z_pred 30 mm), sequence only: one frame, GT 20 mm -> (10 * 20 + 150 * 10) / 160
+      = 10.625 mm.
+    - dataset_9/keyframe_5 (B = 4 mm), keyframe files only (as keyframe 5 of each dataset, a single frame): GT 30 mm
+      on rows 12..47 -> 7.5 mm.
+
+    Sequence mean = (4.5 + 10.625 + 7.5) / 3 = 7.541667 mm over 4 frames (the frames pooled would give
+    (7.5 + 1.5 + 10.625 + 7.5) / 4 = 6.78125); keyframe protocol = (7.5 + 7.5) / 2 = 7.5 mm over keyframe_1 and _5.
+    """
+    root = tmp_path / "sequences"
+    rows = np.zeros((48, 160), bool)
+    rows[12:] = True
+    sparse = np.zeros((48, 160), bool)
+    sparse[20, 30:130] = True
+    kf1 = write_scared_keyframe(root / "dataset_8" / "keyframe_1", 0, 30.0, 4.0, rows)
+    nan = np.float32(np.nan)
+    frames = [(0, np.where(rows, 30.0, nan)), (3, np.full((48, 160), 24.0)), (4, np.where(sparse, 30.0, nan))]
+    write_sequence(kf1, frames, None)
+    extra_left, extra_right, _ = shifted_pair(5)
+    cv2.imwrite(str(kf1 / "left" / "000003.png"), extra_left)
+    cv2.imwrite(str(kf1 / "right" / "000003.png"), extra_right)
+    write_sequence(root / "dataset_8" / "keyframe_2", [(1, np.full((48, 160), 20.0))], 5.0)
+    write_scared_keyframe(root / "dataset_9" / "keyframe_5", 2, 30.0, 4.0, rows)
+    return root
+
+
+def test_find_sequences_pairs_frames_by_name_and_keeps_a_single_keyframe(sequence_root, tmp_path):
+    sequences = find_sequences(sequence_root)
+    assert [s.name for s in sequences] == ["dataset_8/keyframe_1", "dataset_8/keyframe_2", "dataset_9/keyframe_5"]
+    assert [f.name for f in sequences[0].frames] == ["000000", "000001", "000002"]
+    assert [f.sequence for f in sequences[0].frames] == [True] * 3
+    (single,) = sequences[2].frames
+    assert single.gt.name == "left_depth_map.tiff" and not single.sequence
+    (one,) = find_sequences(sequence_root / "dataset_8" / "keyframe_2")
+    assert one.name == "keyframe_2" and one.calibration.name == "endoscope_calibration.yaml"
+    assert find_sequences(sequence_root / "dataset_9") == []  # keyframes only: the keyframe protocol's data
+
+
+def test_sequence_mean_is_the_hand_computed_one(sequence_root, constant_model):
+    rows = evaluate_sequences(find_sequences(sequence_root), keyframe_predictors(constant_model, "cpu"))
+    model = [r for r in rows if r["method"] == "model"]
+    assert [(r["pair"], r["frame"]) for r in model] == [
+        ("dataset_8/keyframe_1", "000000"), ("dataset_8/keyframe_1", "000001"), ("dataset_8/keyframe_1", "000002"),
+        ("dataset_8/keyframe_2", "000000"), ("dataset_9/keyframe_5", "Left_Image")]
+    maes = [r["depth_mae_mm"] for r in model]
+    assert maes[0] == pytest.approx(7.5, abs=1e-4) and maes[1] == pytest.approx(1.5, abs=1e-4)
+    assert math.isnan(maes[2]) and math.isnan(model[2]["seconds"])  # skipped: not run
+    assert model[2]["gt_coverage"] == pytest.approx(100 / 7680)
+    assert maes[3] == pytest.approx(10.625, abs=1e-4) and maes[4] == pytest.approx(7.5, abs=1e-4)
+    keyframes, summary = summarize_sequences(rows)
+    assert summary["model"]["keyframe_mae_mm"] == pytest.approx(
+        {"dataset_8/keyframe_1": 4.5, "dataset_8/keyframe_2": 10.625, "dataset_9/keyframe_5": 7.5}, abs=1e-4)
+    assert summary["model"]["depth_mae_mm"] == pytest.approx((4.5 + 10.625 + 7.5) / 3, abs=1e-4)
+    assert summary["model"]["depth_mae_mm"] != pytest.approx(6.78125, abs=0.1)  # not the pooled frame mean
+    assert (summary["model"]["pairs"], summary["model"]["scored"]) == (3, 3)
+    assert (summary["model"]["frames"], summary["model"]["skipped"]) == (4, 1)
+    first = next(r for r in keyframes if r["pair"] == "dataset_8/keyframe_1" and r["method"] == "model")
+    assert (first["frames"], first["skipped"]) == (2, 1)
+    assert first["coverage"] == pytest.approx((150 / 160 + 150 / 160) / 2)
+
+
+def test_frame_step_and_a_keyframe_with_no_scored_frame(sequence_root):
+    truth = {"truth": lambda left, right: np.full(left.shape[:2], 24.0)}  # Z 24 mm on every pixel
+    (seq,) = find_sequences(sequence_root / "dataset_8" / "keyframe_1")
+    rows = evaluate_sequences([seq], lambda calibration: truth, frame_step=2)
+    assert [r["frame"] for r in rows] == ["000000", "000002"]
+    assert rows[0]["depth_mae_mm"] == pytest.approx(6.0)  # |24 - 30| on rows 12..47, no column missing
+    assert math.isnan(rows[1]["depth_mae_mm"])
+    assert [r["frame"] for r in evaluate_sequences([seq], lambda calibration: truth, frame_step=3)] == ["000000"]
+    _, summary = summarize_sequences(rows[1:])  # the skipped frame alone: the keyframe is not scored
+    assert math.isnan(summary["truth"]["depth_mae_mm"]) and summary["truth"]["scored"] == 0
+    assert summary["truth"]["skipped"] == 1
+
+
+def test_sequence_pngs_read_at_mm_x_128_unless_told(sequence_root):
+    assert depth_png_scales("auto") == {"sequence": 128.0, "keyframe": 256.0}
+    assert depth_png_scales("256") == {"sequence": 256.0, "keyframe": 256.0}
+    (seq,) = find_sequences(sequence_root / "dataset_8" / "keyframe_2")
+    gt_reader = {"truth": lambda left, right: np.full(left.shape[:2], 20.0)}
+    auto = evaluate_sequences([seq], lambda calibration: gt_reader)
+    at_256 = evaluate_sequences([seq], lambda calibration: gt_reader, depth_png_scales("256"))
+    assert auto[0]["depth_mae_mm"] == pytest.approx(0.0) and at_256[0]["depth_mae_mm"] == pytest.approx(10.0)
+
+
+@pytest.mark.parametrize("break_it, needle", [
+    (lambda kf: (kf / "right" / "000001.png").unlink(), "frame 000001 has GT depth but no right image"),
+    (lambda kf: [p.unlink() for p in (kf / "right").iterdir()] and (kf / "right").rmdir(), "without right/"),
+    (lambda kf: (kf / "endoscope_calibration.yaml").unlink(), "without endoscope_calibration.yaml or stereo_calib"),
+])
+def test_a_broken_sequence_is_named(tmp_path, break_it, needle):
+    kf = write_sequence(tmp_path / "kf", [(0, np.full((48, 160), 20.0)), (1, np.full((48, 160), 20.0))], 4.0)
+    break_it(kf)
+    with pytest.raises(ImageError, match=needle):
+        find_sequences(kf)
+
+
+def test_cli_on_scared_sequences(sequence_root, constant_model, tmp_path):
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, [str(sequence_root), "--model", str(constant_model), "--out", str(out),
+                                       "--provider", "cpu"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["protocol"] == "sequence mean" and summary["depth_png_scale"] == {"sequence": 128.0,
+                                                                                     "keyframe": 256.0}
+    model = summary["methods"]["model"]
+    assert model["depth_mae_mm"] == pytest.approx(22.625 / 3, abs=1e-4)
+    assert (model["frames"], model["skipped"], model["pairs"]) == (4, 1, 3)
+    with open(out / "per_frame.csv") as f:
+        frames = list(csv.DictReader(f))
+    assert len(frames) == 5 * 3 and frames[6]["depth_mae_mm"] == ""  # frame 000002 of keyframe 1, skipped
+    with open(out / "per_pair.csv") as f:
+        keyframes = list(csv.DictReader(f))
+    assert [float(r["depth_mae_mm"]) for r in keyframes if r["method"] == "model"] == pytest.approx(
+        [4.5, 10.625, 7.5], abs=1e-3)
+    assert "protocol: sequence mean" in result.output and "dataset_8/keyframe_2" in result.output
+
+    result = CliRunner().invoke(main, [str(sequence_root), "--model", str(constant_model), "--out", str(out),
+                                       "--provider", "cpu", "--protocol", "keyframe"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["protocol"] == "keyframe" and summary["methods"]["model"]["pairs"] == 2
+    assert summary["methods"]["model"]["depth_mae_mm"] == pytest.approx(7.5, abs=1e-4)
+    assert "protocol: keyframe" in result.output
+
+    result = CliRunner().invoke(main, [str(sequence_root), "--model", str(constant_model), "--out", str(out),
+                                       "--provider", "cpu", "--frame-step", "2"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["protocol"] == "sequence mean, 1 frame in 2"
+    # keyframe_1: frames 0 and 2 (skipped) -> 7.5; the others keep their one frame
+    assert summary["methods"]["model"]["depth_mae_mm"] == pytest.approx((7.5 + 10.625 + 7.5) / 3, abs=1e-4)
+
+
+def test_cli_sequence_protocol_without_a_sequence_is_one_line(scared_root, constant_model):
+    result = CliRunner().invoke(main, [str(scared_root), "--model", str(constant_model), "--protocol", "sequence"])
+    assert result.exit_code == 2
+    assert result.stderr.strip().startswith("rresm-eval: error: ") and "no SCARED sequence" in result.stderr
+
+
+def test_cli_help_states_the_cut_off_and_the_png_scales():
+    text = CliRunner().invoke(main, ["--help"]).output
+    assert "[default: 192.0; x>0]" in text and "[default: auto]" in text
+    helps = {p.name: p.help for p in main.params}  # click re-wraps the printed text (and splits at hyphens)
+    assert "192 is the cut-off of the STTR and SCARED evaluation scripts" in helps["max_disparity"]
+    assert "--max-disparity inf" in helps["max_disparity"]
+    assert "128 for a sequence's depthmap/ frames" in helps["depth_png_scale"]
+
+
+def test_max_disparity_inf_scores_every_gt_pixel(tmp_path, constant_model):
+    """KITTI/Middlebury score GT beyond 192 px too: a 250 px GT pixel counts only without the cut-off."""
+    gt = np.full((48, 160), 10.0, np.float32)
+    gt[:, :16] = 250.0  # 10 % of the pixels beyond the cut-off
+    pair = StereoSample("wide", *shifted_pair(0)[:2], gt)
+    constant = {"ten": lambda left, right: np.full(left.shape[:2], 10.0)}
+    cut = evaluate_pairs([pair], constant)[0]
+    none = evaluate_pairs([pair], constant, max_disparity=math.inf)[0]
+    assert cut["epe"] == pytest.approx(0.0) and cut["n_gt"] == 144 * 48
+    assert none["epe"] == pytest.approx(0.1 * 240.0) and none["n_gt"] == 160 * 48
+    data = write_plain_layout(tmp_path / "data", 1)
+    result = CliRunner().invoke(main, [str(data), "--model", str(constant_model), "--out", str(tmp_path / "o"),
+                                       "--max-disparity", "inf"])
+    assert result.exit_code == 0, result.output
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["max_disparity"] == "none"
 
 
 def test_cli_providers_alias_is_hidden(tmp_path, constant_model):

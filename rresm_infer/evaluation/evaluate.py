@@ -9,9 +9,14 @@ Data, one of:
   left_depth_map.tiff``) or a folder holding ``dataset_N/keyframe_M/`` of them. The raw pairs go through the SDK's
   rectify -> predict -> depth -> back-onto-the-original-grid path and are scored against the GT Z in mm (SCARED's
   depth MAE: frames under 10 % GT coverage skipped, missing depth counted as an error, per keyframe then mean).
+- SCARED sequences (what papers report): a keyframe folder holding ``left/ right/ depthmap/`` (raw frames and the
+  toolkit's per-frame depth PNGs, paired by file stem) and its calibration. Every frame with GT is scored; a
+  keyframe's MAE is the mean over its frames, the score the plain mean over keyframes. The output names the
+  protocol of each number: ``keyframe`` or ``sequence mean``.
 
-Writes ``per_pair.csv`` (one row per pair or keyframe and method) and ``summary.json`` (per method, the mean of
-each metric over the pairs, every pair weighing the same).
+Writes ``per_pair.csv`` (one row per pair or keyframe and method), for sequences ``per_frame.csv`` (one row per frame
+and method), and ``summary.json`` (per method, the mean of each metric over the pairs or keyframes, each weighing
+the same).
 """
 from __future__ import annotations
 
@@ -39,7 +44,7 @@ from ..formats import (DISPARITY_SUFFIXES, IMAGE_SUFFIXES, PNG_SCALE, atomic_wri
 from ..images import load_image
 from .baseline import SGBMConfig, sgbm_disparity, sgbm_with_confidence
 from .metrics import (DEFAULT_MAX_DISPARITY, DisparityMetrics, band_epe, boundary_mask, depth_coverage, depth_mae,
-                      disparity_metrics, disparity_report, scared_mae, sparsification)
+                      disparity_metrics, disparity_report, enough_gt_depth, scared_mae, sparsification)
 
 if TYPE_CHECKING:
     from ..estimator import DepthEstimator
@@ -61,6 +66,18 @@ NAMED_PAIR_STEMS = (("left", "right", "disp_left"), ("stereo_left", "stereo_righ
 SCARED_LEFT, SCARED_RIGHT, SCARED_CALIBRATION = "Left_Image.png", "Right_Image.png", "endoscope_calibration.yaml"
 # The release's 3-D image first; a uint16 PNG of Z x 256 (0 = unknown) is what the SCARED toolkit writes from it.
 SCARED_GT = ("left_depth_map.tiff", "left_depth_map.png")
+# A keyframe's interpolated sequence as the SCARED toolkit extracts it into the keyframe folder
+# (scripts/extract_sequence_dataset.py --depth: left/NNNNNN.png raw frames, depthmap/NNNNNN.png Z in mm x 128 on the
+# raw left grid, 0 unknown), with right/ holding the raw right frames (the lower half of each data/rgb.mp4 frame).
+SEQUENCE_LEFT, SEQUENCE_RIGHT, SEQUENCE_GT = "left", "right", "depthmap"
+# The release's yaml, or the toolkit's stereo_calib.json where the sequence was extracted into another folder.
+SEQUENCE_CALIBRATIONS = (SCARED_CALIBRATION, "stereo_calib.json")
+GT_SUFFIXES = (".png", ".tiff", ".tif")
+SEQUENCE_PNG_SCALE = 128.0  # the toolkit's sequence extraction writes its PNGs at mm x 128 (its scale_factor default)
+# What a SCARED number is, in the output and summary.json: one frame per keyframe, or the toolkit's (and the
+# papers') mean over every frame with GT of each keyframe's sequence.
+PROTOCOL_KEYFRAME, PROTOCOL_SEQUENCE = "keyframe", "sequence mean"
+PROTOCOLS = ("auto", "keyframe", "sequence")
 
 
 @dataclass(frozen=True)
@@ -140,8 +157,9 @@ def find_pairs(data: Path) -> list[PairFiles]:
     if not scenes:
         raise ImageError(
             "not an evaluation set: expected left/ right/ disparity/, a Middlebury scene (im0.png im1.png "
-            "disp0GT.pfm), a pair folder (left right disp_left, or stereo_left stereo_right gt_disparity) or SCARED "
-            f"keyframes ({SCARED_LEFT} {SCARED_RIGHT} {SCARED_CALIBRATION} {SCARED_GT[0]})",
+            "disp0GT.pfm), a pair folder (left right disp_left, or stereo_left stereo_right gt_disparity), SCARED "
+            f"keyframes ({SCARED_LEFT} {SCARED_RIGHT} {SCARED_CALIBRATION} {SCARED_GT[0]}) or SCARED sequences "
+            f"({SEQUENCE_LEFT}/ {SEQUENCE_RIGHT}/ {SEQUENCE_GT}/ per keyframe)",
             data,
         )
     return scenes
@@ -307,18 +325,22 @@ BAND_COLUMNS = (("EPE<8", "epe_d0_8"), ("8-16", "epe_d8_16"), ("16-32", "epe_d16
                 ("64+", "epe_d64_"), ("edge", "epe_edge"))
 DEPTH_COLUMNS = (("MAE mm", "depth_mae_mm"), ("scored", "scored"), ("cov%", "coverage"), ("GT%", "gt_coverage"),
                  ("ms", "seconds"))
+SEQUENCE_COLUMNS = (("MAE mm", "depth_mae_mm"), ("scored", "scored"), ("frames", "frames"), ("skipped", "skipped"),
+                    ("cov%", "coverage"), ("GT%", "gt_coverage"), ("ms", "seconds"))
 
 
 def format_table(summary: Mapping[str, Mapping[str, float | int]],
                  columns: Sequence[tuple[str, str]] = DISPARITY_COLUMNS) -> str:
     """A small fixed-width table of the headline numbers per method. Disparity sets: EPE/Bad-3/D1/coverage over all
     GT pixels, then over non-occluded ones (``nocEPEv``: EPE over answered pixels only), and milliseconds per pair;
-    SCARED (``DEPTH_COLUMNS``): depth MAE, keyframes scored, coverage of the GT pixels, GT coverage, milliseconds."""
+    SCARED (``DEPTH_COLUMNS``): depth MAE, keyframes scored, coverage of the GT pixels, GT coverage, milliseconds;
+    SCARED sequences (``SEQUENCE_COLUMNS``) add the frames scored and skipped. Counts print as integers."""
     scale = {"coverage": 100.0, "gt_coverage": 100.0, "seconds": 1000.0}
     width = max(len("method"), *(len(m) for m in summary))
     lines = [f"{'method':<{width}} {'pairs':>5} " + " ".join(f"{h:>7}" for h, _ in columns)]
     for method, means in summary.items():
-        cells = " ".join(f"{means[k] * scale.get(k, 1.0):>7.2f}" for _, k in columns)
+        cells = " ".join(f"{means[k]:>7d}" if isinstance(means[k], int) else f"{means[k] * scale.get(k, 1.0):>7.2f}"
+                         for _, k in columns)
         lines.append(f"{method:<{width}} {means['pairs']:>5} {cells}")
     return "\n".join(lines)
 
@@ -384,28 +406,35 @@ def _natural_key(path: Path) -> list[int | str]:
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.as_posix())]
 
 
+def _unit_name(data: Path, folder: Path) -> str:
+    return data.name if folder == data else folder.relative_to(data).as_posix()
+
+
+def _keyframe_folders(data: Path) -> list[Path]:
+    """``data`` itself, or the folders one or two levels below it, that hold a Left_Image.png."""
+    if (data / SCARED_LEFT).is_file():
+        return [data]
+    found = {p.parent for pattern in (f"*/{SCARED_LEFT}", f"*/*/{SCARED_LEFT}") for p in data.glob(pattern)}
+    return sorted(found, key=_natural_key)
+
+
+def _keyframe_files(data: Path, folder: Path) -> KeyframeFiles:
+    for needed in (SCARED_RIGHT, SCARED_CALIBRATION):
+        if not (folder / needed).is_file():
+            raise ImageError(f"SCARED keyframe without {needed}", folder)
+    gt = next((folder / g for g in SCARED_GT if (folder / g).is_file()), None)
+    if gt is None:
+        raise ImageError(f"SCARED keyframe without ground truth ({' or '.join(SCARED_GT)})", folder)
+    return KeyframeFiles(_unit_name(data, folder), folder, gt)
+
+
 def find_keyframes(data: Path) -> list[KeyframeFiles]:
     """SCARED keyframes: ``data`` itself, or the folders one or two levels below it (``dataset_N/keyframe_M``) that
     hold a Left_Image.png; [] when there are none. Every keyframe must have its right image, calibration and GT."""
     data = Path(data)
     if not data.is_dir():
         return []
-    if (data / SCARED_LEFT).is_file():
-        folders = [data]
-    else:
-        found = {p.parent for pattern in (f"*/{SCARED_LEFT}", f"*/*/{SCARED_LEFT}") for p in data.glob(pattern)}
-        folders = sorted(found, key=_natural_key)
-    keyframes = []
-    for folder in folders:
-        for needed in (SCARED_RIGHT, SCARED_CALIBRATION):
-            if not (folder / needed).is_file():
-                raise ImageError(f"SCARED keyframe without {needed}", folder)
-        gt = next((folder / g for g in SCARED_GT if (folder / g).is_file()), None)
-        if gt is None:
-            raise ImageError(f"SCARED keyframe without ground truth ({' or '.join(SCARED_GT)})", folder)
-        keyframes.append(KeyframeFiles(data.name if folder == data else folder.relative_to(data).as_posix(),
-                                       folder, gt))
-    return keyframes
+    return [_keyframe_files(data, folder) for folder in _keyframe_folders(data)]
 
 
 def read_gt_depth(path: Path, png_scale: float = PNG_SCALE) -> np.ndarray:
@@ -423,15 +452,109 @@ def read_gt_depth(path: Path, png_scale: float = PNG_SCALE) -> np.ndarray:
     return z
 
 
-def load_keyframe(files: KeyframeFiles, png_scale: float = PNG_SCALE) -> KeyframeSample:
-    """Read a keyframe's raw pair (BGR uint8) and GT depth, checking that their sizes agree."""
-    left, right = load_image(files.folder / SCARED_LEFT), load_image(files.folder / SCARED_RIGHT)
-    gt = read_gt_depth(files.gt, png_scale)
+def _raw_pair(left_path: Path, right_path: Path, gt: np.ndarray, gt_path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A frame's raw pair (BGR uint8), checked against each other's and the GT's size."""
+    left, right = load_image(left_path), load_image(right_path)
     height, width = left.shape[:2]
-    for path, shape in ((files.folder / SCARED_RIGHT, right.shape[:2]), (files.gt, gt.shape)):
+    for path, shape in ((right_path, right.shape[:2]), (gt_path, gt.shape)):
         if shape != (height, width):
             raise ImageError(f"size {shape[1]}x{shape[0]} differs from the left image's {width}x{height}", path)
+    return left, right
+
+
+def load_keyframe(files: KeyframeFiles, png_scale: float = PNG_SCALE) -> KeyframeSample:
+    """Read a keyframe's raw pair (BGR uint8) and GT depth, checking that their sizes agree."""
+    gt = read_gt_depth(files.gt, png_scale)
+    left, right = _raw_pair(files.folder / SCARED_LEFT, files.folder / SCARED_RIGHT, gt, files.gt)
     return KeyframeSample(files.name, left, right, gt, files.calibration)
+
+
+@dataclass(frozen=True)
+class SequenceFrame:
+    """One frame of a keyframe's sequence: file stem, raw left and right images, GT depth file. ``sequence``: the
+    GT is a depthmap/ PNG of the toolkit's extraction (else the keyframe's own GT file)."""
+
+    name: str
+    left: Path
+    right: Path
+    gt: Path
+    sequence: bool = True
+
+
+@dataclass(frozen=True)
+class SequenceFiles:
+    """A keyframe's sequence: its name (``dataset_8/keyframe_1``), calibration and frames with GT, in order."""
+
+    name: str
+    calibration: Path
+    frames: tuple[SequenceFrame, ...]
+
+
+def _is_sequence(folder: Path) -> bool:
+    return (folder / SEQUENCE_GT).is_dir() and (folder / SEQUENCE_LEFT).is_dir()
+
+
+def _files_by_stem(folder: Path, suffixes: tuple[str, ...]) -> dict[str, Path]:
+    found: dict[str, Path] = {}
+    for path in sorted(folder.iterdir()) if folder.is_dir() else ():
+        if path.suffix.lower() in suffixes and path.is_file():
+            if path.stem in found:
+                raise ImageError(f"two files for frame {path.stem}: {found[path.stem].name} and {path.name}", folder)
+            found[path.stem] = path
+    return found
+
+
+def _sequence_files(name: str, folder: Path) -> SequenceFiles:
+    """The frames of a sequence folder: every depthmap/ file, each with its left/ and right/ image."""
+    calibration = next((folder / c for c in SEQUENCE_CALIBRATIONS if (folder / c).is_file()), None)
+    if calibration is None:
+        raise ImageError(f"SCARED sequence without {' or '.join(SEQUENCE_CALIBRATIONS)}", folder)
+    if not (folder / SEQUENCE_RIGHT).is_dir():
+        raise ImageError(f"SCARED sequence without {SEQUENCE_RIGHT}/ (the raw right frames: the lower half of each "
+                         "data/rgb.mp4 frame, named as in left/)", folder)
+    gts = _files_by_stem(folder / SEQUENCE_GT, GT_SUFFIXES)
+    if not gts:
+        raise ImageError(f"SCARED sequence with no depth file in {SEQUENCE_GT}/", folder)
+    sides = {side: _files_by_stem(folder / side, IMAGE_SUFFIXES) for side in (SEQUENCE_LEFT, SEQUENCE_RIGHT)}
+    frames = []
+    for stem in sorted(gts, key=lambda s: _natural_key(Path(s))):
+        for side, images in sides.items():
+            if stem not in images:
+                raise ImageError(f"frame {stem} has GT depth but no {side} image", folder / side)
+        frames.append(SequenceFrame(stem, sides[SEQUENCE_LEFT][stem], sides[SEQUENCE_RIGHT][stem], gts[stem]))
+    return SequenceFiles(name, calibration, tuple(frames))
+
+
+def find_sequences(data: Path) -> list[SequenceFiles]:
+    """SCARED keyframe sequences: ``data`` itself, or the folders one or two levels below it, that hold ``left/`` and
+    ``depthmap/``; [] when there is none. With at least one, a keyframe folder without them (keyframe 5 of each
+    dataset is a single frame) is a sequence of its one keyframe frame, as the toolkit's extraction makes it."""
+    data = Path(data)
+    if not data.is_dir():
+        return []
+    if _is_sequence(data):
+        folders = [data]
+    else:
+        found = {p.parent for pattern in (f"*/{SEQUENCE_GT}", f"*/*/{SEQUENCE_GT}") for p in data.glob(pattern)}
+        folders = [f for f in found if _is_sequence(f)]
+    if not folders:
+        return []
+    sequences = {f: _sequence_files(_unit_name(data, f), f) for f in folders}
+    for folder in _keyframe_folders(data):
+        if folder not in sequences:
+            kf = _keyframe_files(data, folder)
+            frame = SequenceFrame(Path(SCARED_LEFT).stem, folder / SCARED_LEFT, folder / SCARED_RIGHT, kf.gt, False)
+            sequences[folder] = SequenceFiles(kf.name, kf.calibration, (frame,))
+    return [sequences[f] for f in sorted(sequences, key=_natural_key)]
+
+
+def depth_png_scales(choice: str) -> dict[str, float]:
+    """``--depth-png-scale`` as the scale of each kind of GT PNG: ``sequence`` (depthmap/ frames) and ``keyframe``
+    (left_depth_map.png). ``auto``: 128 for the first (what the toolkit's sequence extraction writes), 256 for the
+    second (the toolkit library's default)."""
+    if choice == "auto":
+        return {"sequence": SEQUENCE_PNG_SCALE, "keyframe": PNG_SCALE}
+    return dict.fromkeys(("sequence", "keyframe"), float(choice))
 
 
 def depth_predictors(estimator: DepthEstimator, sgbm: SGBMConfig = SGBMConfig()) -> dict[str, DepthPredictor]:
@@ -504,6 +627,95 @@ def evaluate_keyframes(
     return rows
 
 
+def evaluate_sequences(
+    sequences: Iterable[SequenceFiles], predictors_for: Callable[[Path], Mapping[str, DepthPredictor]],
+    png_scales: Mapping[str, float] = depth_png_scales("auto"), frame_step: int = 1,
+    progress: Callable[[int], object] = lambda frames: None,
+) -> list[Row]:
+    """Score every ``frame_step``-th frame of each sequence (1: every frame, the toolkit's protocol): one row per
+    (keyframe, frame, method), in that order.
+
+    Columns: ``pair`` (the keyframe), ``frame`` (its file stem), ``method``, ``seconds``, ``depth_mae_mm``,
+    ``coverage`` and ``gt_coverage`` as :func:`evaluate_keyframes`. A frame whose GT covers under 10 % of it is not
+    run (the toolkit leaves it out of its valid.csv): its rows hold NaN but for ``gt_coverage``.
+    """
+    rows: list[Row] = []
+    for sequence in sequences:
+        predictors = predictors_for(sequence.calibration)
+        for frame in sequence.frames[::frame_step]:
+            gt = read_gt_depth(frame.gt, png_scales["sequence" if frame.sequence else "keyframe"])
+            base = {"pair": sequence.name, "frame": frame.name}
+            gt_coverage = float(np.isfinite(gt).mean())
+            if not enough_gt_depth(gt):
+                rows += [{**base, "method": method, "seconds": math.nan, "depth_mae_mm": math.nan,
+                          "coverage": math.nan, "gt_coverage": gt_coverage} for method in predictors]
+                progress(1)
+                continue
+            left, right = _raw_pair(frame.left, frame.right, gt, frame.gt)
+            for method, predict in predictors.items():
+                depth, seconds = _timed(method, predict, left, right, gt.shape,
+                                        f"frame {frame.name} of {sequence.name}")
+                mae = depth_mae(depth, gt)
+                rows.append({**base, "method": method, "seconds": seconds,
+                             "depth_mae_mm": math.nan if mae is None else mae,
+                             "coverage": depth_coverage(depth, gt), "gt_coverage": gt_coverage})
+            progress(1)
+    return rows
+
+
+def keyframe_rows(frame_rows: Sequence[Row]) -> list[Row]:
+    """One row per (keyframe, method) of :func:`evaluate_sequences`' rows: ``frames`` scored, ``skipped`` (under
+    10 % GT), ``depth_mae_mm`` the mean over its scored frames (NaN: none), and the means over them of
+    ``coverage``, ``gt_coverage`` and ``seconds``."""
+    groups: dict[tuple[str, str], list[Row]] = {}
+    for r in frame_rows:
+        groups.setdefault((str(r["pair"]), str(r["method"])), []).append(r)
+    out: list[Row] = []
+    for (pair, method), rows in groups.items():
+        scored = [r for r in rows if math.isfinite(float(r["depth_mae_mm"]))]
+
+        def mean(key: str) -> float:
+            return float(np.mean([float(r[key]) for r in scored])) if scored else math.nan
+
+        out.append({"pair": pair, "method": method, "frames": len(scored), "skipped": len(rows) - len(scored),
+                    "depth_mae_mm": mean("depth_mae_mm"), "coverage": mean("coverage"),
+                    "gt_coverage": mean("gt_coverage"), "seconds": mean("seconds")})
+    return out
+
+
+def summarize_sequences(frame_rows: Sequence[Row]) -> tuple[list[Row], dict[str, dict[str, object]]]:
+    """(:func:`keyframe_rows`, summary per method): ``depth_mae_mm`` the SCARED sequence score (the mean over its
+    frames per keyframe, then the plain mean over keyframes, each keyframe weighing the same however many frames it
+    has), ``pairs`` keyframes, ``scored`` those with a scored frame, ``frames`` and ``skipped`` summed over them,
+    ``keyframe_mae_mm`` each keyframe's mean, and the means over keyframes of coverage, GT coverage and seconds."""
+    per_keyframe = keyframe_rows(frame_rows)
+    summary: dict[str, dict[str, object]] = dict(summarize(per_keyframe))
+    for method, means in summary.items():
+        mine = [r for r in per_keyframe if r["method"] == method]
+        means["depth_mae_mm"] = scared_mae((r["pair"], float(r["depth_mae_mm"]))
+                                           for r in frame_rows if r["method"] == method)
+        means["scored"] = sum(int(r["frames"]) > 0 for r in mine)
+        means["frames"] = sum(int(r["frames"]) for r in mine)
+        means["skipped"] = sum(int(r["skipped"]) for r in mine)
+        means["keyframe_mae_mm"] = {str(r["pair"]): r["depth_mae_mm"] for r in mine}
+    return per_keyframe, summary
+
+
+def format_keyframes(rows: Sequence[Row]) -> str:
+    """Per keyframe (rows of :func:`keyframe_rows`): frames scored and skipped, then each method's mean MAE (mm)."""
+    methods = list(dict.fromkeys(str(r["method"]) for r in rows))
+    by_keyframe: dict[str, dict[str, Row]] = {}
+    for r in rows:
+        by_keyframe.setdefault(str(r["pair"]), {})[str(r["method"])] = r
+    width = max(len("keyframe"), *(len(k) for k in by_keyframe))
+    lines = [f"{'keyframe':<{width}} {'frames':>6} {'skipped':>7} " + " ".join(f"{m:>11}" for m in methods)]
+    for name, mine in by_keyframe.items():
+        first = mine[methods[0]]
+        cells = " ".join(f"{float(mine[m]['depth_mae_mm']):>11.3f}" for m in methods)
+        lines.append(f"{name:<{width}} {first['frames']:>6} {first['skipped']:>7} {cells}")
+    return "\n".join(lines)
+
+
 def summarize_keyframes(rows: Sequence[Row]) -> dict[str, dict[str, float | int]]:
     """:func:`summarize`, with ``depth_mae_mm`` the SCARED score (mean per keyframe, then the plain mean over
     keyframes; NaN when none is scored) and ``scored`` the number of keyframes it averages."""
@@ -515,11 +727,15 @@ def summarize_keyframes(rows: Sequence[Row]) -> dict[str, dict[str, float | int]
     return summary
 
 
-def write_results(out: Path, rows: Sequence[Row], summary: Mapping[str, object]) -> None:
-    """``out/per_pair.csv`` from the rows and ``out/summary.json`` from the summary document (NaN as null)."""
+def write_results(out: Path, rows: Sequence[Row], summary: Mapping[str, object],
+                  frames: Sequence[Row] = ()) -> None:
+    """``out/per_pair.csv`` from the rows, ``out/per_frame.csv`` from a sequence's frame rows (when given) and
+    ``out/summary.json`` from the summary document (NaN as null)."""
     try:
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(out / "per_pair.csv", rows_to_csv(rows).encode())
+        if frames:
+            atomic_write(out / "per_frame.csv", rows_to_csv(frames).encode())
         atomic_write(out / "summary.json", (json.dumps(_json_safe(summary), indent=2) + "\n").encode())
     except OSError as e:
         raise RRESMError(f"cannot write results ({e.strerror or e})", out) from None
@@ -535,7 +751,8 @@ class _EvalCommand(OneLineErrors):
               help="RRESM ONNX model (default: the installed one, as rresm-infer).")
 @click.option("--max-disparity", default=DEFAULT_MAX_DISPARITY, show_default=True,
               type=click.FloatRange(min=0, min_open=True),
-              help="GT pixels with disparity >= this are not scored (disparity sets).")
+              help="Disparity sets: GT pixels with disparity >= this (px) are not scored. 192 is the cut-off of the "
+                   "STTR and SCARED evaluation scripts; KITTI's and Middlebury's apply none: --max-disparity inf.")
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Evaluate only the first N pairs (or keyframes).")
 @click.option("--out", "out", type=click.Path(path_type=Path, file_okay=False), default=Path("rresm-eval"),
               show_default=True, help="Folder for per_pair.csv and summary.json.")
@@ -550,13 +767,22 @@ class _EvalCommand(OneLineErrors):
 @click.option("--min-network-side", type=click.IntRange(min=0), default=None,
               help="As rresm-infer's: enlarge smaller images to this shorter side for the network (0: off; default: "
                    "the model's metadata).")
-@click.option("--depth-png-scale", type=click.Choice(["256", "128"]), default="256", show_default=True,
-              help="SCARED GT depth PNGs hold mm x this: 256 (the toolkit library), 128 (its keyframe script).")
+@click.option("--depth-png-scale", type=click.Choice(["auto", "256", "128"]), default="auto", show_default=True,
+              help="SCARED GT depth PNGs hold mm x this. auto: 128 for a sequence's depthmap/ frames (what the "
+                   "toolkit's sequence extraction writes), 256 for a keyframe's left_depth_map.png (the toolkit "
+                   "library's default).")
+@click.option("--protocol", type=click.Choice(PROTOCOLS), default="auto", show_default=True,
+              help="SCARED: 'sequence' scores every frame with GT of each keyframe's sequence (left/ right/ "
+                   "depthmap/), mean per keyframe then over keyframes, as the toolkit and papers do; 'keyframe' one "
+                   "frame per keyframe (Left_Image.png ...); auto: sequence where a keyframe folder holds one.")
+@click.option("--frame-step", type=click.IntRange(min=1), default=1, show_default=True,
+              help="SCARED sequences: score every Nth frame only (1: every frame, the toolkit's protocol); the "
+                   "output then says '1 frame in N'.")
 # The option's first spelling; kept so that old scripts run, hidden so that one name is documented.
 @click.option("--providers", "providers_alias", type=click.Choice(PROVIDERS), default=None, hidden=True)
 def main(data: tuple[Path, ...], model: Path | None, max_disparity: float, limit: int | None, out: Path, alpha: float,
          provider: str, scales: tuple[float, ...], min_network_side: int | None, depth_png_scale: str,
-         providers_alias: str | None) -> None:
+         protocol: str, frame_step: int, providers_alias: str | None) -> None:
     """Evaluate the RRESM model and StereoSGBM (holes filled, and raw) on DATA, in the same run.
 
     DATA (one or more folders; several: disparity sets only): rectified pairs with GT disparity (left/ right/
@@ -564,34 +790,63 @@ def main(data: tuple[Path, ...], model: Path | None, max_disparity: float, limit
     gt_disparity: KITTI's px x 256 PNG), or Middlebury
     scene folder(s): im0.png im1.png disp0GT.pfm [mask0nocc.png]), scored in px; or SCARED keyframes (a keyframe
     folder, or one holding dataset_N/keyframe_M/: Left_Image.png Right_Image.png endoscope_calibration.yaml
-    left_depth_map.tiff or .png), rectified, matched and scored as depth in mm on the original left grid. Writes
-    OUT/per_pair.csv and OUT/summary.json; exit status 2 on bad input."""
+    left_depth_map.tiff or .png), rectified, matched and scored as depth in mm on the original left grid; or SCARED
+    sequences (keyframe folders holding left/ right/ depthmap/ frames paired by name, and endoscope_calibration.yaml
+    or stereo_calib.json), every frame scored. Writes OUT/per_pair.csv (and for sequences OUT/per_frame.csv) and
+    OUT/summary.json; exit status 2 on bad input."""
     provider = providers_alias or provider
-    depth_png_scale = float(depth_png_scale)
+    png_scales = depth_png_scales(depth_png_scale)
     if model is None:
         from ..session import default_model_path
 
         model = default_model_path(provider)
     sgbm_config = SGBMConfig()
     # Bad data fails here or in select_pairs, before the model loads. Several DATA folders: disparity sets only.
-    keyframes = find_keyframes(data[0])[:limit] if len(data) == 1 else []
-    if keyframes:
-        samples = (load_keyframe(k, depth_png_scale)
+    sequences = find_sequences(data[0])[:limit] if len(data) == 1 and protocol != "keyframe" else []
+    if protocol == "sequence" and not sequences:
+        raise ImageError(f"no SCARED sequence: no keyframe folder holds {SEQUENCE_LEFT}/ {SEQUENCE_RIGHT}/ "
+                         f"{SEQUENCE_GT}/", data[0])
+    keyframes = find_keyframes(data[0])[:limit] if len(data) == 1 and not sequences else []
+    frame_rows: list[Row] = []
+    label = ""
+    if sequences:
+        label = PROTOCOL_SEQUENCE + (f", 1 frame in {frame_step}" if frame_step > 1 else "")
+        with tqdm(total=sum(len(s.frames[::frame_step]) for s in sequences), desc="frames", unit="frame",
+                  disable=None) as bar:
+            frame_rows = evaluate_sequences(sequences, keyframe_predictors(model, provider, alpha, sgbm_config),
+                                            png_scales, frame_step, bar.update)
+        rows, summary = summarize_sequences(frame_rows)
+        columns = SEQUENCE_COLUMNS
+        settings: dict[str, object] = {"kind": "scared", "protocol": label, "alpha": alpha,
+                                       "depth_png_scale": png_scales, "frame_step": frame_step}
+    elif keyframes:
+        label = PROTOCOL_KEYFRAME
+        samples = (load_keyframe(k, png_scales["keyframe"])
                    for k in tqdm(keyframes, desc="keyframes", unit="keyframe", disable=None))
         rows = evaluate_keyframes(samples, keyframe_predictors(model, provider, alpha, sgbm_config))
         summary, columns = summarize_keyframes(rows), DEPTH_COLUMNS
-        settings: dict[str, object] = {"kind": "scared", "alpha": alpha, "depth_png_scale": depth_png_scale}
+        settings = {"kind": "scared", "protocol": label, "alpha": alpha, "depth_png_scale": png_scales["keyframe"]}
     else:
         pairs = [p for folder in data for p in select_pairs(folder)][:limit]
         predictors = {"model": model_predictor(model, provider, min_network_side), **sgbm_predictors(sgbm_config)}
         samples_d = (load_sample(p) for p in tqdm(pairs, desc="pairs", unit="pair", disable=None))
         rows = evaluate_pairs(samples_d, predictors, max_disparity, scales)
         summary, columns = summarize(rows), DISPARITY_COLUMNS
-        settings = {"kind": "disparity", "max_disparity": max_disparity, "scales": list(scales),
+        # inf (KITTI's and Middlebury's protocol) is written as "none": JSON has no inf, and null would read as unset
+        cut_off = max_disparity if math.isfinite(max_disparity) else "none"
+        settings = {"kind": "disparity", "max_disparity": cut_off, "scales": list(scales),
                     "min_network_side": min_network_side}
     write_results(out, rows, {"data": [str(d) for d in data], "model": str(model), **settings, "sgbm": asdict(sgbm_config),
-                              "methods": summary})
+                              "methods": summary}, frame_rows)
     click.echo(format_table(summary, columns))
+    if sequences:
+        click.echo(f"protocol: {label} (every frame with GT of each keyframe's sequence, frames under 10 % GT "
+                   "skipped; MAE per keyframe = mean over its frames, then the plain mean over keyframes, as the "
+                   "SCARED toolkit and papers). Per keyframe, MAE mm:")
+        click.echo(format_keyframes(rows))
+    elif keyframes:
+        click.echo(f"protocol: {label} (one frame per keyframe, its own GT; papers report the sequence mean: give "
+                   f"each keyframe's {SEQUENCE_LEFT}/ {SEQUENCE_RIGHT}/ {SEQUENCE_GT}/ frames, docs/evaluation.md)")
     if columns is DISPARITY_COLUMNS:
         click.echo("EPE by GT disparity band (px) and within 2 px of a GT disparity jump:")
         click.echo(format_table(summary, BAND_COLUMNS))

@@ -169,6 +169,13 @@ def disparity_report(
     return report
 
 
+def enough_gt_depth(gt_depth: np.ndarray, min_gt_coverage: float = MIN_GT_COVERAGE) -> bool:
+    """Whether a SCARED frame is scored: its known GT depth (finite, > 0) covers at least ``min_gt_coverage`` of its
+    pixels (the toolkit's valid.csv rule: coverage >= 10 %)."""
+    known = np.count_nonzero(valid_prediction_mask(gt_depth))
+    return known > 0 and known >= min_gt_coverage * np.asarray(gt_depth).size
+
+
 def depth_mae(
     pred_depth: np.ndarray,
     gt_depth: np.ndarray,
@@ -183,9 +190,9 @@ def depth_mae(
     pred = np.asarray(pred_depth, dtype=np.float64)
     gt = np.asarray(gt_depth, dtype=np.float64)
     _check_same_shape(pred, gt)
-    sel = valid_prediction_mask(gt)  # same rule for "known depth": finite and > 0
-    if not sel.any() or np.count_nonzero(sel) < min_gt_coverage * gt.size:
+    if not enough_gt_depth(gt, min_gt_coverage):
         return None
+    sel = valid_prediction_mask(gt)  # same rule for "known depth": finite and > 0
     z_pred = np.where(valid_prediction_mask(pred), pred, 0.0)[sel]
     return float(np.mean(np.abs(z_pred - gt[sel])))
 
