@@ -5,7 +5,7 @@
 The graph's contract, which the runtime relies on:
   inputs  ``left``, ``right``: float32 [N, 3, H, W], RGB in [0, 1]; N, H, W dynamic, H and W multiples of pad_multiple
   outputs ``disparity``: float32 [N, 1, H, W], pixels, left view, at input resolution;
-          ``confidence``: float32 [N, 1, H, W] in [0, 1], the same grid (export/regression.py's DisparityHead.confidence)
+          ``confidence``: float32 [N, 1, H, W] in [0, 1], the same grid (export/rresm.py's CONFIDENCE_DEFINITION)
   ``metadata_props``: model_name, model_version, config, config_json, max_disparity, pad_multiple, input_color_order,
   input_range, source_checkpoint_sha256, training_data, training_steps, min_network_side, confidence_definition,
   graph_rewrites
@@ -28,8 +28,7 @@ import torch
 
 from rresm_infer.tools.optimize import optimize_model
 
-from .regression import CONFIDENCE_DEFINITION
-from .rresm import RRESM
+from .rresm import CONFIDENCE_DEFINITION, RRESM
 from .train import build_model, file_sha256, load_checkpoint
 
 OPSET = 17

@@ -65,14 +65,21 @@ class PhotometricRefinement(nn.Module):
         window: side of the square window the absolute differences are averaged over (odd).
         temperature: softmax temperature as a fraction of each pixel's cost spread (mean minus min over offsets).
         floor: added to the scaled spread (cost units: grey levels in [0, 1]) so that a flat cost gives even weights.
+        agreement_centre, agreement_width: the photometric agreement (:meth:`refine_with_agreement`) is
+            ``sigmoid((centre - ratio) / width)`` of the residual ratio; measured on Middlebury, KITTI and synthetic
+            pairs, pixels within 1 px of the truth have a median ratio of 0.2-0.45, those off by 3 px or more 0.76-0.9.
+        texture_floor: grey level added to the window's texture before dividing by it (one 8-bit level).
     """
 
-    def __init__(self, radius: int = 4, window: int = 11, temperature: float = 0.2, floor: float = 1e-4) -> None:
+    def __init__(self, radius: int = 4, window: int = 11, temperature: float = 0.2, floor: float = 1e-4,
+                 agreement_centre: float = 0.8, agreement_width: float = 0.1, texture_floor: float = 1.0 / 255.0) -> None:
         super().__init__()
         if radius < 1:
             raise ValueError("the refinement needs at least three offsets (radius >= 1)")
         self.shifts = range(-int(radius) - 1, int(radius) + 2)  # one beyond either end, for the parabolas
         self.temperature, self.floor = float(temperature), float(floor)
+        self.agreement_centre, self.agreement_width = float(agreement_centre), float(agreement_width)
+        self.texture_floor = float(texture_floor)
         self.box = BoxMean(window)
         self.register_buffer("offsets", torch.tensor(list(self.shifts)[1:-1], dtype=torch.float32), persistent=False)
         self.register_buffer("grey", torch.tensor(GREY_WEIGHTS).view(1, 3, 1, 1), persistent=False)
@@ -81,16 +88,27 @@ class PhotometricRefinement(nn.Module):
         g = (image * self.grey).sum(1, keepdim=True)  # [N, 1, H, W]
         return g - self.box(g)
 
-    def costs(self, left: torch.Tensor, right: torch.Tensor, disparity: torch.Tensor) -> torch.Tensor:
-        """[N, K, H, W] windowed mean |left - right warped by disparity + offset_k| of the zero-mean grey views."""
+    def costs(self, left: torch.Tensor, right: torch.Tensor,
+              disparity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """([N, K, H, W] windowed mean |left - right warped by disparity + offset_k| of the zero-mean grey views,
+        [N, 1, H, W] the windowed mean |left| of the zero-mean grey left view: its texture)."""
         gl, gr = self.zero_mean_grey(left), self.zero_mean_grey(right)  # [N, 1, H, W]
         w = gl.shape[-1]
         columns = torch.arange(w, dtype=gl.dtype, device=gl.device).view(1, 1, 1, w) - disparity  # right-view x
         warped = shifted_samples(gr, columns, self.shifts)
-        return self.box(torch.cat([(gl - warped[j]).abs() for j in self.shifts], 1))
+        return self.box(torch.cat([(gl - warped[j]).abs() for j in self.shifts], 1)), self.box(gl.abs())
 
     def forward(self, left: torch.Tensor, right: torch.Tensor, disparity: torch.Tensor) -> torch.Tensor:
-        cost = self.costs(left, right, disparity)  # [N, K + 2, H, W]: the offsets and one more on either side
+        return self.refine_with_agreement(left, right, disparity)[0]
+
+    def refine_with_agreement(self, left: torch.Tensor, right: torch.Tensor,
+                              disparity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(refined disparity, photometric agreement) [N, 1, H, W] each. The agreement is near 1 where the views
+        match at the refined disparity and near 0 where they do not (half-occlusions, gross errors): it scores the
+        residual ratio, the softmax-weighted window cost over the window's texture, which does not depend on the
+        image's contrast. A textureless window has no residual and no texture: it agrees, and the network's
+        confidence decides there."""
+        cost, texture = self.costs(left, right, disparity)  # [N, K + 2, H, W]: the offsets and one more either side
         c0, c1, c2 = cost[:, :-2], cost[:, 1:-1], cost[:, 2:]  # [N, K, H, W] each: neighbours of every offset
         # Vertex of the parabola through each offset's cost and its neighbours' (|vertex| <= 1/2 px).
         vertex = (0.5 * (c0 - c2) / (c0 - 2.0 * c1 + c2).clamp_min(self.floor)).clamp(-0.5, 0.5)
@@ -99,5 +117,9 @@ class PhotometricRefinement(nn.Module):
         # A softmax written out: onnxruntime's Softmax over a non-last axis transposes and ran 10x slower. The
         # exponents are <= 0 (the minimum is subtracted), so nothing overflows.
         weights = torch.exp((lowest - c1) / scale)  # [N, K, H, W]
+        total = weights.sum(1, keepdim=True)
         position = self.offsets.view(1, -1, 1, 1) + vertex
-        return disparity + (weights * position).sum(1, keepdim=True) / weights.sum(1, keepdim=True)
+        residual = (weights * c1).sum(1, keepdim=True) / total  # the expected cost under the same weights
+        ratio = residual / (texture + self.texture_floor)
+        agreement = torch.sigmoid((self.agreement_centre - ratio) / self.agreement_width)
+        return disparity + (weights * position).sum(1, keepdim=True) / total, agreement

@@ -12,7 +12,7 @@ from .aggregation import convbn3d
 # (numbers in docs/accuracy.md).
 CONFIDENCE_RADIUS_PX = 8.0
 QUARTER_PLANE_PX = 4.0  # the cost volume has max_disparity / 4 planes (rresm.py): 4 px apart
-CONFIDENCE_DEFINITION = (
+HEAD_CONFIDENCE_DEFINITION = (
     "largest softmax mass of the network's disparity distribution (pred1 head, before HFDO and the photometric "
     "refinement) within any window of +-8 px (+-2 planes at 1/4 resolution), bilinearly upsampled; 1 = one sharp "
     "peak, low = flat or two-peaked"

@@ -13,7 +13,14 @@ from .cost_volume import build_gwc_volume
 from .feature import FeatureNet
 from .hfdo import HFDO
 from .photometric import PhotometricRefinement
-from .regression import DisparityHead
+from .regression import HEAD_CONFIDENCE_DEFINITION, DisparityHead
+
+# What the exported graph's second output is (its metadata confidence_definition).
+CONFIDENCE_DEFINITION = (
+    HEAD_CONFIDENCE_DEFINITION + "; times the photometric agreement sigmoid((0.8 - r) / 0.1), where r is the "
+    "refinement's softmax-weighted 11x11 zero-mean grey SAD at the refined disparity over the window's mean "
+    "|zero-mean grey| + 1/255: near 0 where the views disagree (half-occlusions, gross errors)"
+)
 
 
 class Predictions(NamedTuple):
@@ -57,13 +64,19 @@ class RRESM(nn.Module):
 
     def forward_with_confidence(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Eval mode's disparity [N, 1, H, W] (the same numbers as ``forward``) and the confidence [N, 1, H, W] in
-        [0, 1] of the pred1 head's own softmax (DisparityHead.confidence): what the exported graph returns."""
+        [0, 1]: what the exported graph returns. The confidence is the pred1 head's own softmax mass
+        (DisparityHead.confidence) times the photometric refinement's agreement, which catches what the softmax
+        is sure of and the pixels contradict (half-occlusions, gross errors)."""
         if self.training:
             raise RuntimeError("forward_with_confidence is for eval mode (model.eval())")
         size = left.shape[-2:]
         context, _, cost1 = self._costs(left, right)
         centred1, offset1, confidence = self.head1.centred_with_confidence(cost1, size)
-        return self._refined(left, right, centred1, offset1, context), confidence
+        disparity = self._hfdo(centred1, offset1, context)
+        if self.refine is None:
+            return disparity, confidence
+        refined, agreement = self.refine.refine_with_agreement(left, right, disparity)
+        return refined, confidence * agreement
 
     def _costs(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(left context [N, 96, H/4, W/4], cost0, cost1 [N, c, D, H/4, W/4])."""
@@ -77,10 +90,13 @@ class RRESM(nn.Module):
     def _refined(self, left: torch.Tensor, right: torch.Tensor, centred1: torch.Tensor, offset1: torch.Tensor,
                  context: torch.Tensor) -> torch.Tensor:
         """HFDO on pred1, then (eval mode only) the photometric refinement: [N, 1, H, W] px."""
-        refined = self.hfdo(centred1, context, offset1) if self.hfdo is not None else centred1 + offset1
+        refined = self._hfdo(centred1, offset1, context)
         if self.training or self.refine is None:
             return refined
         return self.refine(left, right, refined)
+
+    def _hfdo(self, centred1: torch.Tensor, offset1: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        return self.hfdo(centred1, context, offset1) if self.hfdo is not None else centred1 + offset1
 
     def train(self, mode: bool = True) -> "RRESM":
         super().train(mode)

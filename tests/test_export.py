@@ -9,8 +9,7 @@ import torch
 from export.config import get_config
 from export.export_onnx import (PARITY_CONFIDENCE_MAX, check_graph, checkpoint_metadata, deployed_parameter_count,
                                 export_model, parity, real_pair)
-from export.regression import CONFIDENCE_DEFINITION
-from export.rresm import RRESM
+from export.rresm import CONFIDENCE_DEFINITION, RRESM
 from export.train import file_sha256, load_checkpoint
 
 

@@ -40,7 +40,8 @@ def refine_reference(left, right, disparity, radius, window, temperature, floor)
     for o in offsets:
         warped = np.stack([bilinear_row(gr[y], np.arange(w) - disparity[y] - o) for y in range(h)])
         costs.append(box_reference(np.abs(gl - warped), window))
-    shift = np.zeros((h, w))
+    texture = box_reference(np.abs(gl), window)
+    shift, agreement = np.zeros((h, w)), np.zeros((h, w))
     for y in range(h):
         for x in range(w):
             c = [cost[y, x] for cost in costs]
@@ -50,7 +51,9 @@ def refine_reference(left, right, disparity, radius, window, temperature, floor)
             scale = temperature * (inner.mean() - inner.min()) + floor
             weights = np.exp((inner.min() - inner) / scale)
             shift[y, x] = (weights * (offsets[1:-1] + np.array(vertices))).sum() / weights.sum()
-    return disparity + shift
+            ratio = (weights * inner).sum() / weights.sum() / (texture[y, x] + 1.0 / 255.0)
+            agreement[y, x] = 1.0 / (1.0 + np.exp(-(0.8 - ratio) / 0.1))
+    return disparity + shift, agreement
 
 
 def textured_pair(h: int, w: int, shift: float, seed: int = 0):
@@ -82,10 +85,26 @@ def test_refinement_matches_the_float64_definition():
     disparity = rng.uniform(0, 6, (20, 28))
     module = PhotometricRefinement(radius=2, window=5).double()
     with torch.no_grad():
-        got = module(torch.from_numpy(left)[None], torch.from_numpy(right)[None], torch.from_numpy(disparity)[None, None])
-    want = refine_reference(left, right, disparity, 2, 5, 0.2, 1e-4)
+        got, agreement = module.refine_with_agreement(torch.from_numpy(left)[None], torch.from_numpy(right)[None],
+                                                      torch.from_numpy(disparity)[None, None])
+    want, want_agreement = refine_reference(left, right, disparity, 2, 5, 0.2, 1e-4)
     np.testing.assert_allclose(got[0, 0].numpy(), want, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(agreement[0, 0].numpy(), want_agreement, atol=1e-9, rtol=0)
     assert np.abs(want - disparity).max() > 0.5  # the refinement moved something
+    assert want_agreement.min() < 0.2 < 0.8 < want_agreement.max()  # two random views: mostly, not always, apart
+
+
+def test_agreement_is_high_on_a_matching_pair_and_low_on_unrelated_views():
+    left, right = textured_pair(48, 96, shift=7.3)
+    # A right view that shows something else: independent noise, nothing of it matches the left view at any shift.
+    other = np.repeat(np.random.default_rng(5).random((1, 48, 96)), 3, axis=0)
+    start = torch.full((1, 1, 48, 96), 7.3 + 0.4, dtype=torch.float64)
+    module = PhotometricRefinement().double()
+    with torch.no_grad():
+        _, match = module.refine_with_agreement(torch.from_numpy(left)[None], torch.from_numpy(right)[None], start)
+        _, mismatch = module.refine_with_agreement(torch.from_numpy(left)[None], torch.from_numpy(other)[None], start)
+    inner = (slice(None), slice(None), slice(8, -8), slice(16, -16))
+    assert float(match[inner].min()) > 0.95 and float(mismatch[inner].median()) < 0.1
 
 
 def test_refinement_pulls_a_wrong_disparity_to_the_true_shift():
