@@ -1,7 +1,13 @@
-"""Stereo calibration files: the SCARED ``endoscope_calibration.yaml`` and the JSON the SCARED toolkit writes.
+"""Stereo calibration files: the SCARED ``endoscope_calibration.yaml``, the JSON the SCARED toolkit writes, and
+Middlebury's ``calib.txt`` of an already-rectified pair.
 
 Conventions (OpenCV ``stereoCalibrate``): K1/D1 left intrinsics and distortion, K2/D2 right, and R, T map
 left-camera coordinates to right-camera coordinates. T is in millimetres.
+
+A rectified pair (:class:`RectifiedCalibration`) needs no R, T or distortion: its rows already line up, and depth is
+Z = f * B / (d + doffs), where doffs = cx1 - cx0 is the x-difference of the two principal points (0 when rectified
+with OpenCV's CALIB_ZERO_DISPARITY, as the SCARED recipe is). It is the same geometry as OpenCV's Q matrix with
+Q[3, 3] = (cx0 - cx1) / Tx = doffs / B.
 """
 from __future__ import annotations
 
@@ -89,13 +95,89 @@ class StereoCalibration:
     @classmethod
     def from_file(cls, path: str | Path) -> "StereoCalibration":
         """Read an OpenCV FileStorage YAML/XML or a JSON calibration (FileStorage JSON or plain nested lists)."""
-        path = Path(path)
-        if not path.is_file():
-            raise CalibrationError("calibration file not found", path)
-        if path.stat().st_size == 0:
-            raise CalibrationError("calibration file is empty", path)
+        path = _existing_file(path)
+        if is_middlebury_file(path):
+            raise CalibrationError("a .txt calibration is Middlebury's calib.txt of a rectified pair, not one to "
+                                   "rectify with; read it with read_calibration()", path)
         values = _read_json(path) if path.suffix.lower() == ".json" else _read_filestorage(path)
         return _from_values(values, path)
+
+
+@dataclasses.dataclass(frozen=True)
+class RectifiedCalibration:
+    """The geometry of an already-rectified pair: nothing to rectify, depth = f * B / (d + doffs).
+
+    ``cx``/``cy`` are the left principal point (px), None for the image centre; they place the 3-D points only.
+    """
+
+    focal_px: float
+    baseline_mm: float
+    doffs_px: float = 0.0
+    cx: float | None = None
+    cy: float | None = None
+    image_size: tuple[int, int] | None = None  # (width, height)
+    source: str | None = None
+
+    def __post_init__(self) -> None:
+        problem = geometry_problem(self.focal_px, self.baseline_mm) or doffs_problem(self.doffs_px)
+        for name in ("cx", "cy"):
+            value = getattr(self, name)
+            if problem is None and value is not None and not _finite_number(value):
+                problem = f"{name} must be a finite number, got {value!r}"
+        if problem is not None:
+            raise CalibrationError(problem, self.source)
+        for name in ("focal_px", "baseline_mm", "doffs_px", "cx", "cy"):
+            value = getattr(self, name)
+            object.__setattr__(self, name, None if value is None else float(value))
+        if self.image_size is not None:
+            object.__setattr__(self, "image_size", (int(self.image_size[0]), int(self.image_size[1])))
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "RectifiedCalibration":
+        """Read a Middlebury 2014 ``calib.txt`` (cam0, cam1, doffs, baseline in mm, width, height)."""
+        path = _existing_file(path)
+        values = _read_middlebury(path)
+        return _rectified_from_middlebury(values, path)
+
+
+def read_calibration(path: str | Path) -> "StereoCalibration | RectifiedCalibration":
+    """Any calibration file the SDK reads: a Middlebury calib.txt (a rectified pair) or a stereo calibration."""
+    path = _existing_file(path)
+    if is_middlebury_file(path):
+        return RectifiedCalibration.from_file(path)
+    return StereoCalibration.from_file(path)
+
+
+def is_middlebury_file(path: Path) -> bool:
+    """A .txt file (Middlebury's calib.txt): the formats OpenCV and JSON read are .yaml/.yml/.xml/.json."""
+    return path.suffix.lower() == ".txt"
+
+
+def doffs_problem(doffs_px: Any) -> str | None:
+    """Why ``doffs_px`` cannot be the principal points' x-difference of a rectified pair, or None."""
+    if not _finite_number(doffs_px):
+        return f"doffs must be a finite number of pixels, got {doffs_px!r}"
+    if abs(float(doffs_px)) > _MAX_IMAGE_SIDE:
+        return f"doffs {float(doffs_px):g} px is larger than any image ({_MAX_IMAGE_SIDE} px)"
+    return None
+
+
+def _finite_number(value: Any) -> bool:
+    if isinstance(value, bool):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except (TypeError, ValueError, OverflowError):
+        return False
+
+
+def _existing_file(path: str | Path) -> Path:
+    path = Path(path)
+    if not path.is_file():
+        raise CalibrationError("calibration file not found", path)
+    if path.stat().st_size == 0:
+        raise CalibrationError("calibration file is empty", path)
+    return path
 
 
 def geometry_problem(focal_px: float, baseline_mm: float) -> str | None:
@@ -350,6 +432,87 @@ def _positive_size(w: float, h: float, path: Path) -> tuple[int, int]:
     if max(w, h) > _MAX_IMAGE_SIDE:
         raise CalibrationError(f"image size {w:.0f} x {h:.0f} has a side over {_MAX_IMAGE_SIDE} px", path)
     return int(w), int(h)
+
+
+# Middlebury 2014 calib.txt: key=value lines. The ones depth needs; ndisp, isint, vmin, vmax, dyavg and dymax
+# describe the ground truth and are not read.
+_MIDDLEBURY_KEYS = ("cam0", "cam1", "doffs", "baseline", "width", "height")
+# Middlebury writes its values to 3 decimals: the two cameras of a rectified pair share f and cy, and doffs is
+# cx1 - cx0, to within that rounding.
+_MIDDLEBURY_TOL_PX = 0.01
+_MAX_MIDDLEBURY_BYTES = 64 * 1024  # the real files are ~200 bytes; a larger .txt is not one of them
+
+
+def _read_middlebury(path: Path) -> dict[str, tuple[str, int]]:
+    """key -> (value text, line number) of a ``key=value`` file; a line of another form is refused."""
+    if path.stat().st_size > _MAX_MIDDLEBURY_BYTES:
+        raise CalibrationError(f"is over {_MAX_MIDDLEBURY_BYTES // 1024} KB; a Middlebury calib.txt is a few lines",
+                               path)
+    try:
+        text = path.read_text(encoding="ascii")
+    except (OSError, UnicodeDecodeError) as e:
+        raise CalibrationError(f"not a readable Middlebury calib.txt ({type(e).__name__})", path) from None
+    values: dict[str, tuple[str, int]] = {}
+    for number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        key, sep, value = line.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise CalibrationError(f"line {number} is not key=value (a Middlebury calib.txt holds cam0=[...], "
+                                   "cam1=[...], doffs=, baseline=, width=, height=)", path)
+        if key in values:
+            raise CalibrationError(f"key {key!r} appears twice (lines {values[key][1]} and {number})", path)
+        values[key] = (value.strip(), number)
+    missing = [k for k in _MIDDLEBURY_KEYS if k not in values]
+    if missing:
+        raise CalibrationError(f"not a Middlebury calib.txt: missing {', '.join(missing)}", path)
+    return values
+
+
+def _middlebury_number(values: dict[str, tuple[str, int]], key: str, path: Path) -> float:
+    text, number = values[key]
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise CalibrationError(f"line {number}: {key} must be a finite number, got {text!r}", path)
+    return value
+
+
+def _middlebury_camera(values: dict[str, tuple[str, int]], key: str, path: Path) -> np.ndarray:
+    """``[f 0 cx; 0 f cy; 0 0 1]`` as a 3 x 3 float64 matrix."""
+    text, number = values[key]
+    body = text[1:-1] if text.startswith("[") and text.endswith("]") else None
+    try:
+        rows = [[float(v) for v in row.split()] for row in body.split(";")] if body is not None else []
+        K = np.array(rows, dtype=np.float64)
+    except ValueError:
+        K = np.zeros(0)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or not np.allclose(K[2], (0.0, 0.0, 1.0)):
+        raise CalibrationError(f"line {number}: {key} must be a camera matrix [f 0 cx; 0 f cy; 0 0 1], got "
+                               f"{text[:60]!r}", path)
+    return K
+
+
+def _rectified_from_middlebury(values: dict[str, tuple[str, int]], path: Path) -> RectifiedCalibration:
+    K0, K1 = (_middlebury_camera(values, key, path) for key in ("cam0", "cam1"))
+    doffs, baseline = (_middlebury_number(values, key, path) for key in ("doffs", "baseline"))
+    width, height = (_middlebury_number(values, key, path) for key in ("width", "height"))
+    size = _positive_size(width, height, path)
+    if abs(K0[0, 0] - K1[0, 0]) > _MIDDLEBURY_TOL_PX or abs(K0[1, 2] - K1[1, 2]) > _MIDDLEBURY_TOL_PX:
+        raise CalibrationError(
+            f"cam0 and cam1 differ in focal length ({K0[0, 0]:g}, {K1[0, 0]:g}) or cy ({K0[1, 2]:g}, "
+            f"{K1[1, 2]:g}): not a rectified pair", path)
+    if abs((K1[0, 2] - K0[0, 2]) - doffs) > _MIDDLEBURY_TOL_PX:
+        raise CalibrationError(
+            f"doffs {doffs:g} is not cam1's cx minus cam0's ({K1[0, 2]:g} - {K0[0, 2]:g} = "
+            f"{K1[0, 2] - K0[0, 2]:g}): the file is inconsistent", path)
+    return RectifiedCalibration(
+        focal_px=float(K0[0, 0]), baseline_mm=baseline, doffs_px=doffs, cx=float(K0[0, 2]), cy=float(K0[1, 2]),
+        image_size=size, source=str(path),
+    )
 
 
 def _validate(c: StereoCalibration) -> None:

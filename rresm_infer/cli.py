@@ -34,6 +34,11 @@ PROVIDERS = ("auto", "cpu", "cuda", "tensorrt", "openvino", "openvino-bf16")
 Pair = tuple[str, "np.ndarray | Path", "np.ndarray | Path", str, str]  # stem, left, right, left name, right name
 
 
+def absolute(path: str | Path) -> str:
+    """The path as --json reports every path: absolute and resolved, whatever form it was given in."""
+    return str(Path(path).resolve())
+
+
 class Stopped(BaseException):
     """SIGINT or SIGTERM, raised where the main thread is; a BaseException so no ``except Exception`` swallows it,
     and not KeyboardInterrupt, which click would turn into an extra blank line and "Aborted!"."""
@@ -203,23 +208,23 @@ def collect_pairs(left: Path, right: Path | None, stacked: str | None) -> tuple[
         if len(set(stems)) != len(stems):
             raise ImageError("two left images share a stem; outputs would overwrite each other", left)
         pairs = pair_by_name(lefts, rights)
-        return len(pairs), iter((l.stem, l, r, str(l), str(r)) for l, r in pairs)
+        return len(pairs), iter((l.stem, l, r, absolute(l), absolute(r)) for l, r in pairs)
     if is_video(left) and is_video(right):
         return None, _video_pairs(iter_stereo_video(left, right), left)
-    return 1, iter([(left.stem, left, right, str(left), str(right))])
+    return 1, iter([(left.stem, left, right, absolute(left), absolute(right))])
 
 
 def _video_pairs(frames, video: Path) -> Iterator[Pair]:
     for index, l, r in frames:
-        name = f"{video}#{index}"
+        name = f"{absolute(video)}#{index}"
         yield f"{video.stem}_{index:06d}", l, r, name, name
 
 
 @click.command(cls=OneLineErrors, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("left", type=click.Path(path_type=Path))
 @click.argument("right", type=click.Path(path_type=Path), required=False)
-@click.option("--calib", type=click.Path(path_type=Path), help="Stereo calibration (SCARED yaml or JSON). "
-              "Without it the inputs must already be rectified.")
+@click.option("--calib", type=click.Path(path_type=Path), help="Stereo calibration (SCARED yaml or JSON), or "
+              "Middlebury's calib.txt of a rectified pair. Without it the inputs must already be rectified.")
 @click.option("-o", "--output", type=str, default="rresm_out", show_default=True, callback=check_output,
               help="Output folder.")
 @click.option("--model", type=click.Path(path_type=Path), help="ONNX model (default: the installed one).")
@@ -233,6 +238,9 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
 @click.option("--focal-px", type=float,
               help="Focal length (px) of already-rectified inputs, for depth without --calib.")
 @click.option("--baseline-mm", type=float, help="Baseline (mm) of already-rectified inputs, with --focal-px.")
+@click.option("--doffs-px", type=float,
+              help="x-difference of the principal points (cx1 - cx0, px; Middlebury's doffs) of already-rectified "
+                   "inputs, with --focal-px: depth = f * B / (d + doffs).  [default: 0]")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary on stdout (no progress bar).")
 @click.option("--save-rectified", is_flag=True, help="Also write the rectified pair.")
 @click.option("--ply", is_flag=True, help="Also write a coloured point cloud (.ply, mm).")
@@ -250,7 +258,7 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
               help="Images whose shorter side (px) is smaller are enlarged to it for the network (at most 4x, before "
                    "--scale): it is more exact on larger disparities. 0 turns it off.  [default: the model's "
                    "metadata min_network_side, 512 for the shipped model]")
-def main(left, right, calib, output, model, provider, alpha, scale, focal_px, baseline_mm, as_json,
+def main(left, right, calib, output, model, provider, alpha, scale, focal_px, baseline_mm, doffs_px, as_json,
          save_rectified, ply, no_alignment_check, stacked, max_pixels, min_confidence, min_network_side) -> None:
     """Depth in millimetres from a stereo endoscope pair: LEFT RIGHT images, folders of images, or videos.
 
@@ -267,12 +275,15 @@ def main(left, right, calib, output, model, provider, alpha, scale, focal_px, ba
         sdk_log.addHandler(logging.NullHandler())
     if (focal_px is None) != (baseline_mm is None):
         raise click.UsageError("give both --focal-px and --baseline-mm, or neither")
+    if doffs_px is not None and focal_px is None:
+        raise click.UsageError("--doffs-px needs --focal-px and --baseline-mm")
     if calib is not None and focal_px is not None:
         raise click.UsageError("--focal-px/--baseline-mm are for rectified inputs; they conflict with --calib")
     total, pairs = collect_pairs(left, right, stacked)
     estimator = DepthEstimator(
         model=model, calibration=calib, providers=provider, alpha=alpha, scale=scale,
-        focal_px=focal_px, baseline_mm=baseline_mm, alignment_check=not no_alignment_check, max_pixels=max_pixels,
+        focal_px=focal_px, baseline_mm=baseline_mm, doffs_px=doffs_px, alignment_check=not no_alignment_check,
+        max_pixels=max_pixels,
         min_confidence=DEFAULT_MIN_CONFIDENCE if min_confidence is None else min_confidence,
         min_network_side=min_network_side,
     )
@@ -281,7 +292,7 @@ def main(left, right, calib, output, model, provider, alpha, scale, focal_px, ba
     for stem, l, r, l_name, r_name in progress:
         result = estimator.predict(l, r)
         written = write_outputs(result, output, stem, save_rectified=save_rectified, ply=ply)
-        entry = {"left": l_name, "right": r_name, "files": [str(p) for p in written], **summary(result)}
+        entry = {"left": l_name, "right": r_name, "files": [absolute(p) for p in written], **summary(result)}
         report.append(entry)
         if not as_json:
             for w in result.warnings:
@@ -292,8 +303,8 @@ def main(left, right, calib, output, model, provider, alpha, scale, focal_px, ba
             progress.write(f"{stem}: {depth_text}; {len(written)} files in {output}", file=sys.stdout)
     if as_json:
         doc = {
-            "output": str(output),
-            "model": str(estimator.model_path),
+            "output": absolute(output),
+            "model": absolute(estimator.model_path),
             "providers": list(estimator.providers),
             "pairs": report,
         }

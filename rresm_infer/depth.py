@@ -1,13 +1,15 @@
 """Disparity (px) -> depth (mm) and 3-D points in the rectified-left camera frame.
 
-Z = f * B / d with f the rectified focal length in pixels and B the baseline in mm (SCARED: f*B ~ 4289 mm px).
+Z = f * B / (d + doffs) with f the rectified focal length in pixels, B the baseline in mm (SCARED: f*B ~ 4289 mm px)
+and doffs the x-difference of the rectified principal points, cx1 - cx0: 0 for pairs rectified with OpenCV's
+CALIB_ZERO_DISPARITY (the SCARED recipe), Middlebury's ``doffs`` for its pairs.
 """
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from .calibration import geometry_problem
+from .calibration import doffs_problem, geometry_problem
 
 # Image evidence: a pixel of the rectified left view whose every channel is at least SATURATED_LEVEL is a specular
 # highlight or blown-out tissue, and one whose brightest channel is at most DARK_LEVEL is the black vignette around a
@@ -51,38 +53,43 @@ def valid_disparity(
     return ok
 
 
-def depth_from_disparity(disparity: np.ndarray, focal_px: float, baseline_mm: float, valid: np.ndarray) -> np.ndarray:
-    """float32 depth in mm, NaN where ``valid`` is False. Computed in float64 so f*B/d loses nothing to rounding."""
-    return depth_and_valid(disparity, focal_px, baseline_mm, valid)[0]
+def depth_from_disparity(
+    disparity: np.ndarray, focal_px: float, baseline_mm: float, valid: np.ndarray, doffs_px: float = 0.0
+) -> np.ndarray:
+    """float32 depth in mm, NaN where ``valid`` is False. Computed in float64 so f*B/(d + doffs) loses nothing to
+    rounding."""
+    return depth_and_valid(disparity, focal_px, baseline_mm, valid, doffs_px)[0]
 
 
 def depth_and_valid(
-    disparity: np.ndarray, focal_px: float, baseline_mm: float, valid: np.ndarray
+    disparity: np.ndarray, focal_px: float, baseline_mm: float, valid: np.ndarray, doffs_px: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
     """(float32 depth in mm, NaN where invalid; ``valid`` narrowed to the pixels whose depth is finite and > 0).
 
     A focal length or baseline that is not plausible geometry (NaN, inf, <= 0, 1e-300) is a ValueError: it would
     give NaN, inf or 0 mm on every pixel that ``valid`` still vouches for. The narrowing catches what is left, a
-    float32 overflow of f*B/d, so ``valid`` never holds a depth that is not a number of millimetres.
+    float32 overflow of f*B/d, and d + doffs <= 0 (a negative doffs can put a match at or beyond infinity), so
+    ``valid`` never holds a depth that is not a number of millimetres.
     """
-    problem = geometry_problem(focal_px, baseline_mm)
+    problem = geometry_problem(focal_px, baseline_mm) or doffs_problem(doffs_px)
     if problem is not None:
         raise ValueError(problem)
-    d = np.asarray(disparity, dtype=np.float64)
+    d = np.asarray(disparity, dtype=np.float64) + float(doffs_px)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         z = ((float(focal_px) * float(baseline_mm)) / d).astype(np.float32)
         ok = np.asarray(valid, dtype=bool) & np.isfinite(z) & (z > 0)
     return np.where(ok, z, np.float32(np.nan)), ok
 
 
-def q_matrix(focal_px: float, baseline_mm: float, cx: float, cy: float) -> np.ndarray:
-    """The reprojection matrix cv2.stereoRectify would give for a rectified pair with equal principal points."""
+def q_matrix(focal_px: float, baseline_mm: float, cx: float, cy: float, doffs_px: float = 0.0) -> np.ndarray:
+    """The reprojection matrix cv2.stereoRectify gives for a rectified pair whose right principal point lies
+    ``doffs_px`` right of the left one: Q[3, 3] = (cx0 - cx1) / Tx = doffs / B, so Z = f * B / (d + doffs)."""
     return np.array(
         [
             [1.0, 0.0, 0.0, -cx],
             [0.0, 1.0, 0.0, -cy],
             [0.0, 0.0, 0.0, focal_px],
-            [0.0, 0.0, 1.0 / baseline_mm, 0.0],
+            [0.0, 0.0, 1.0 / baseline_mm, doffs_px / baseline_mm],
         ],
         dtype=np.float64,
     )

@@ -1,8 +1,9 @@
 """The SDK's front door: a stereo pair in, disparity and depth in millimetres out.
 
-Without a calibration the inputs are taken as already rectified. Depth then needs ``focal_px`` and ``baseline_mm``;
-without them ``StereoResult.depth`` is None (disparity is still returned) and the result carries a warning, so a
-caller never gets depth in made-up units.
+Without a calibration the inputs are taken as already rectified. Depth then needs ``focal_px`` and ``baseline_mm``
+(and ``doffs_px`` where the principal points differ), or a Middlebury ``calib.txt`` as the calibration; without
+them ``StereoResult.depth`` is None (disparity is still returned) and the result carries a warning, so a caller
+never gets depth in made-up units.
 """
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ import cv2
 import numpy as np
 
 from .alignment import AlignmentCheck, check_alignment, identical_views_warning
-from .calibration import StereoCalibration, geometry_problem
+from .calibration import RectifiedCalibration, StereoCalibration, doffs_problem, geometry_problem, read_calibration
 from .depth import depth_and_valid, image_evidence, points_from_disparity, q_matrix, valid_disparity
 from .errors import CalibrationError, ImageError, InferenceError
 from .formats import PNG_SCALE
@@ -74,7 +75,7 @@ class StereoResult:
     rectified_left: np.ndarray  # uint8 H x W x 3 in the estimator's colour order
     rectified_right: np.ndarray
     Q: np.ndarray | None  # 4 x 4 reprojection matrix, None when depth is None
-    focal_px: float | None
+    focal_px: float | None  # depth = focal_px * baseline_mm / (disparity + doffs_px)
     baseline_mm: float | None
     providers: tuple[str, ...]
     timings: Mapping[str, float]  # ms per stage: rectify, alignment (when checked), preprocess, inference, depth
@@ -83,6 +84,7 @@ class StereoResult:
     alignment: AlignmentCheck | None = None  # None when the estimator was built with alignment_check=False
     confidence: np.ndarray | None = None  # float32 in [0, 1] like disparity; None from a graph without that output
     network_size: tuple[int, int] | None = None  # (width, height) the network ran at, after scale and enlarging
+    doffs_px: float = 0.0  # x-difference of the rectified principal points (Middlebury's doffs); 0 once rectified
     _rectifier: StereoRectifier | None = field(default=None, repr=False)
 
     def depth_original(self) -> np.ndarray | None:
@@ -115,9 +117,15 @@ class DepthEstimator:
     ``alignment_check`` (default on, a few ms per pair) measures the vertical misalignment of the rectified pair
     and adds a warning to the result (and the log) when the rows disagree: the calibration does not fit the images.
 
+    Rectified inputs: ``focal_px`` and ``baseline_mm`` (and ``doffs_px``, default 0, the x-difference cx1 - cx0 of
+    the principal points) give depth = f * B / (d + doffs); so does a Middlebury ``calib.txt`` as ``calibration``.
+
     Warm-up: ``warmup=True`` (or a ``warmup_size=(height, width)``, which implies it) runs :meth:`warmup` at
-    construction; it needs an image size, from ``warmup_size`` or else the calibration's, and raises
-    CalibrationError when neither is known. Without it the first ``predict`` at each size pays the warm-up.
+    construction at ``warmup_size`` or else the calibration's image size. Where neither is known (SCARED's yaml
+    records no size) the warm-up is left to the first pair, which pays it at its own size, and an INFO log line says
+    so: a guessed size would warm nothing on CPU (measured: the first run after a warm-up at another shape took as
+    long as a cold one, ~0.65 s at 320 x 256) and would build a TensorRT engine no frame uses. Without warm-up the
+    first ``predict`` at each size pays it.
 
     GPU: ``providers="cuda"`` runs CUDA with IO binding; ``"tensorrt"`` runs TensorRT with CUDA and CPU fallbacks,
     fp16 unless ``trt_fp16_enable=False``, engines cached in ``trt_engine_cache_path`` (default
@@ -152,6 +160,7 @@ class DepthEstimator:
         warmup_size: tuple[int, int] | None = None,
         focal_px: float | None = None,
         baseline_mm: float | None = None,
+        doffs_px: float | None = None,
         intra_op_threads: int | None = None,
         alignment_check: bool = True,
         trt_fp16_enable: bool = True,
@@ -174,17 +183,14 @@ class DepthEstimator:
             raise ValueError(f"scale must be in (0, 1], got {scale}")
         self.scale = float(scale)
         self.alpha = float(alpha)
-        if calibration is not None and not isinstance(calibration, StereoCalibration):
-            calibration = StereoCalibration.from_file(calibration)
-        self.calibration: StereoCalibration | None = calibration
-        if (focal_px is None) != (baseline_mm is None):
-            raise ValueError("give both focal_px and baseline_mm, or neither")
-        if calibration is not None and focal_px is not None:
-            raise ValueError("focal_px/baseline_mm are for rectified inputs; with a calibration they come from it")
-        problem = None if focal_px is None else geometry_problem(focal_px, baseline_mm)  # type: ignore[arg-type]
-        if problem is not None:
-            raise ValueError(f"focal_px/baseline_mm: {problem}")
-        self.focal_px, self.baseline_mm = focal_px, baseline_mm
+        if calibration is not None and not isinstance(calibration, (StereoCalibration, RectifiedCalibration)):
+            calibration = read_calibration(calibration)
+        self.calibration: StereoCalibration | RectifiedCalibration | None = calibration
+        self._rectified = _rectified_geometry(calibration, focal_px, baseline_mm, doffs_px)
+        geometry = self._rectified
+        self.focal_px = None if geometry is None else geometry.focal_px
+        self.baseline_mm = None if geometry is None else geometry.baseline_mm
+        self.doffs_px = None if geometry is None else geometry.doffs_px
         self.model_path = Path(model) if model is not None else default_model_path(providers)
         self.session = open_session(
             self.model_path, providers=providers, intra_op_threads=intra_op_threads,
@@ -193,18 +199,31 @@ class DepthEstimator:
         self.min_network_side = model_min_side(self.session) if min_network_side is None else int(min_network_side)
         self._rectifiers: OrderedDict[tuple[int, int], StereoRectifier] = OrderedDict()  # LRU, bounded
         self._lock = threading.Lock()
-        if warmup or warmup_size is not None:
+        if warmup_size is not None or (warmup and self._image_size is not None):
             self.warmup(warmup_size)
+        elif warmup:
+            where = "no calibration was given" if calibration is None else f"{self._source} records no image size"
+            log.info("warm-up left to the first pair: %s (pass warmup_size=(height, width))", where)
 
     @property
     def providers(self) -> tuple[str, ...]:
         return self.session.providers
 
+    @property
+    def _image_size(self) -> tuple[int, int] | None:
+        """(width, height) the calibration is for, None where it does not say."""
+        return None if self.calibration is None else self.calibration.image_size
+
+    @property
+    def _source(self) -> str | None:
+        return None if self.calibration is None else self.calibration.source
+
     def rectifier(self, image_size: tuple[int, int]) -> StereoRectifier:
         """The (cached) rectifier for this (width, height); requires a calibration. The MAX_CACHED_RECTIFIERS most
         recently used sizes stay cached, so a folder of mixed sizes does not grow memory without bound."""
-        if self.calibration is None:
-            raise CalibrationError("no calibration was given")
+        if not isinstance(self.calibration, StereoCalibration):
+            raise CalibrationError("no calibration was given" if self.calibration is None else
+                                   "the calibration is of a rectified pair: nothing to rectify", self._source)
         with self._lock:
             rect = self._rectifiers.get(image_size)
             if rect is None:
@@ -222,11 +241,11 @@ class DepthEstimator:
         ``image_size`` is (height, width) of the input images, as ``image.shape[:2]``; None takes the calibration's
         image size. Safe to call while other threads predict.
         """
-        calib = self.calibration
-        calib_size = None if calib is None else calib.image_size  # (width, height)
+        calib_size = self._image_size  # (width, height)
         if image_size is None:
-            if calib is None or calib_size is None:
-                where = "no calibration was given" if calib is None else f"calibration {calib.source} has no image size"
+            if calib_size is None:
+                where = ("no calibration was given" if self.calibration is None
+                         else f"calibration {self._source} has no image size")
                 raise CalibrationError(f"warm-up needs the input image size: {where}; pass (height, width)")
             w, h = calib_size
         else:
@@ -234,22 +253,25 @@ class DepthEstimator:
                 raise ValueError(f"warm-up size must be (height, width), positive integers; got {image_size!r}")
             h, w = (int(v) for v in image_size)
             if calib_size is not None and calib_size != (w, h):
-                raise ImageError(f"warm-up size is {w}x{h} but the calibration {calib.source} is for "
+                raise ImageError(f"warm-up size is {w}x{h} but the calibration {self._source} is for "
                                  f"{calib_size[0]}x{calib_size[1]}")
-        if calib is not None:
+        if isinstance(self.calibration, StereoCalibration):
             self.rectifier((w, h))
         nw, nh = self.network_size(w, h)
         pad = padding_for(nh, nw, self.session.pad_multiple)
         self.session.warmup(nh + pad.bottom, nw + pad.right)  # the padded size predict will feed
 
     def predict(self, left: ImageSource, right: ImageSource) -> StereoResult:
+        """Disparity, depth and validity of one pair; each view is a file path or a uint8/uint16 image array."""
         timings: dict[str, float] = {}
+        for side, source in (("left", left), ("right", right)):
+            check_image_source(source, side)
         left_img, right_img = load_pair(left, right, self.color_order, self.max_pixels)
         h, w = left_img.shape[:2]
-        if self.calibration is not None and self.calibration.image_size not in (None, (w, h)):
-            cw, ch = self.calibration.image_size
+        if self._image_size not in (None, (w, h)):
+            cw, ch = self._image_size  # type: ignore[misc]
             raise ImageError(
-                f"images are {w}x{h} but the calibration {self.calibration.source} is for {cw}x{ch}",
+                f"images are {w}x{h} but the calibration {self._source} is for {cw}x{ch}",
                 left if not isinstance(left, np.ndarray) else None,
             )
         net_size = self.network_size(w, h)
@@ -257,7 +279,7 @@ class DepthEstimator:
 
         t0 = time.perf_counter()
         rect: StereoRectifier | None = None
-        if self.calibration is not None:
+        if isinstance(self.calibration, StereoCalibration):
             rect = self.rectifier((w, h))
             left_r, right_r = rect.rectify(left_img, right_img)
         else:
@@ -269,7 +291,7 @@ class DepthEstimator:
         content = image_evidence(left_r) if window is None else window & image_evidence(left_r)
         alignment: AlignmentCheck | None = None
         if self.alignment_check:
-            alignment = check_alignment(left_r, right_r, content)
+            alignment = check_alignment(left_r, right_r, content, rectifier=rect)
             warnings += alignment.warnings()
             t1b = time.perf_counter()
             timings["alignment"] = (t1b - t1) * 1e3
@@ -294,11 +316,11 @@ class DepthEstimator:
         valid = valid_disparity(disparity, max_disp, content)
         if confidence is not None:
             valid &= confidence >= self.min_confidence
-        focal, baseline, Q = self._geometry(rect, w, h)
+        focal, baseline, doffs, Q = self._geometry(rect, w, h)
         depth = None
         if focal is not None:
-            depth, valid = depth_and_valid(disparity, focal, baseline, valid)
-        warnings += _output_warnings(disparity, depth, valid, content, max_disp, focal, baseline)
+            depth, valid = depth_and_valid(disparity, focal, baseline, valid, doffs)
+        warnings += _output_warnings(disparity, depth, valid, content, max_disp, focal, baseline, doffs)
         timings["depth"] = (time.perf_counter() - t3) * 1e3
         for message in warnings:
             log.warning("%s: %s", left if not isinstance(left, np.ndarray) else "pair", message)
@@ -319,6 +341,7 @@ class DepthEstimator:
             alignment=alignment,
             confidence=_frozen(confidence),
             network_size=net_size,
+            doffs_px=doffs,
             _rectifier=rect,
         )
 
@@ -335,19 +358,61 @@ class DepthEstimator:
 
     def _geometry(
         self, rect: StereoRectifier | None, w: int, h: int
-    ) -> tuple[float | None, float | None, np.ndarray | None]:
-        """(focal px, baseline mm, Q) of the rectified frame: the rectifier's, the given ones, or None for none."""
+    ) -> tuple[float | None, float | None, float, np.ndarray | None]:
+        """(focal px, baseline mm, doffs px, Q) of the rectified frame: the rectifier's (doffs 0: CALIB_ZERO_DISPARITY),
+        the rectified pair's, or None for none."""
         if rect is not None:
-            return rect.focal_px, rect.baseline_mm, rect.Q
-        if self.focal_px is not None:
-            q = q_matrix(self.focal_px, self.baseline_mm, (w - 1) / 2.0, (h - 1) / 2.0)  # type: ignore[arg-type]
-            return self.focal_px, self.baseline_mm, q
-        return None, None, None
+            return rect.focal_px, rect.baseline_mm, 0.0, rect.Q
+        g = self._rectified
+        if g is None:
+            return None, None, 0.0, None
+        cx = (w - 1) / 2.0 if g.cx is None else g.cx
+        cy = (h - 1) / 2.0 if g.cy is None else g.cy
+        return g.focal_px, g.baseline_mm, g.doffs_px, q_matrix(g.focal_px, g.baseline_mm, cx, cy, g.doffs_px)
 
     def _to_network(self, image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         """uint8 H x W x 3 (estimator order) -> float32 1 x 3 x h x w RGB in [0, 1]."""
         rgb = convert_color_order(resize_image(image, size), self.color_order, "RGB")
         return (np.transpose(rgb, (2, 0, 1))[None].astype(np.float32)) / np.float32(255.0)
+
+
+def _rectified_geometry(
+    calibration: StereoCalibration | RectifiedCalibration | None,
+    focal_px: float | None, baseline_mm: float | None, doffs_px: float | None,
+) -> RectifiedCalibration | None:
+    """The rectified pair's geometry: the calibration's (a Middlebury calib.txt) or the given numbers, or None."""
+    if (focal_px is None) != (baseline_mm is None):
+        raise ValueError("give both focal_px and baseline_mm, or neither")
+    if calibration is not None and (focal_px is not None or doffs_px is not None):
+        raise ValueError("focal_px/baseline_mm/doffs_px are for rectified inputs; with a calibration they come from it")
+    if doffs_px is not None and focal_px is None:
+        raise ValueError("doffs_px needs focal_px and baseline_mm")
+    if isinstance(calibration, RectifiedCalibration):
+        return calibration
+    if focal_px is None:
+        return None
+    problem = geometry_problem(focal_px, baseline_mm) or doffs_problem(0.0 if doffs_px is None else doffs_px)
+    if problem is not None:
+        raise ValueError(f"focal_px/baseline_mm/doffs_px: {problem}")
+    return RectifiedCalibration(focal_px, baseline_mm, 0.0 if doffs_px is None else doffs_px)  # type: ignore[arg-type]
+
+
+# What predict takes for a view, in the words of the error a caller gets for anything else.
+ACCEPTED_SOURCES = ("a file path (str or pathlib.Path) or a numpy uint8/uint16 image array "
+                    "(H x W, H x W x 3 or H x W x 4)")
+
+
+def check_image_source(source: object, side: str) -> None:
+    """An ImageError naming what was given, unless ``source`` is a path or an array (whose pixels load_pair checks).
+
+    Without it a list or None reaches pathlib and surfaces as a TypeError about os.PathLike.
+    """
+    if isinstance(source, (str, Path, np.ndarray)):
+        return
+    kind = type(source)
+    name = kind.__qualname__ if kind.__module__ == "builtins" else f"{kind.__module__}.{kind.__qualname__}"
+    hint = "; np.asarray(x, dtype=np.uint8) makes one from a list" if isinstance(source, (list, tuple)) else ""
+    raise ImageError(f"{side} image is a {name}; give {ACCEPTED_SOURCES}{hint}")
 
 
 def model_min_side(session) -> int:
@@ -396,14 +461,15 @@ def _small_input_warning(w: int, h: int, net_size: tuple[int, int], scale: float
 
 def _output_warnings(
     disparity: np.ndarray, depth: np.ndarray | None, valid: np.ndarray, content: np.ndarray,
-    max_disp: float, focal: float | None, baseline: float | None,
+    max_disp: float, focal: float | None, baseline: float | None, doffs: float = 0.0,
 ) -> list[str]:
     """Warnings about what came out: too little valid, a median depth the rig cannot measure, saturation, clipping."""
     found = [_low_valid_warning(valid, content)]
     if focal is None:
         found.append("no calibration and no focal_px/baseline_mm: depth not computed, disparity only")
     else:
-        found.append(_median_depth_warning(disparity, content, max_disp, focal * baseline))  # type: ignore[operator]
+        fb = focal * baseline  # type: ignore[operator]
+        found.append(_median_depth_warning(disparity, content, max_disp, fb, doffs))
         found.append(_png_clipping_warning(depth))
     saturated = float(np.mean(disparity >= max_disp))
     if saturated > 0.01:
@@ -424,18 +490,24 @@ def _low_valid_warning(valid: np.ndarray, content: np.ndarray) -> str | None:
 
 
 def _median_depth_warning(
-    disparity: np.ndarray, content: np.ndarray, max_disp: float, fb: float
+    disparity: np.ndarray, content: np.ndarray, max_disp: float, fb: float, doffs: float = 0.0
 ) -> str | None:
-    """The median over every content pixel, valid or not, so a scene mostly beyond max_disparity shows too."""
+    """The median over every content pixel, valid or not, so a scene mostly beyond max_disparity shows too.
+
+    The bounds are on the network's disparity d (its range and precision); the depths quoted add ``doffs``.
+    """
     if not content.any():
         return None
     median = float(np.median(disparity[content]))
     if MIN_DISPARITY_PX <= median < max_disp:
         return None
-    depth = f"{fb / median:.1f} mm" if median > 0 else "beyond infinity"
+    depth = f"{fb / (median + doffs):.1f} mm" if median + doffs > 0 else "beyond infinity"
+    # A negative doffs (rare) can put either end at or beyond infinity.
+    near = f"{fb / (max_disp + doffs):.1f}" if max_disp + doffs > 0 else "infinity"
+    far = f"{fb / (MIN_DISPARITY_PX + doffs):.0f} mm" if MIN_DISPARITY_PX + doffs > 0 else "infinity"
     return (
         f"median depth {depth} (disparity {median:.2f} px) is outside what this calibration measures, "
-        f"{fb / max_disp:.1f}..{fb / MIN_DISPARITY_PX:.0f} mm (disparities {MIN_DISPARITY_PX:g}..{max_disp:g} px): "
+        f"{near}..{far} (disparities {MIN_DISPARITY_PX:g}..{max_disp:g} px): "
         "check the focal length, baseline and left/right order"
     )
 

@@ -129,18 +129,21 @@ def test_warmup_uses_the_calibration_size(constant_model, toy_calibration, warmu
         est.warmup((40, 64))
 
 
-def test_warmup_without_a_size_is_an_error(constant_model, toy_calibration, warmups):
-    """SCARED's yaml records no image size: warm-up must say so, not silently skip."""
+def test_warmup_without_a_size_is_left_to_the_first_pair(constant_model, toy_calibration, warmups, caplog):
+    """SCARED's yaml records no image size: warmup=True must not fail; it says so and the first pair warms up.
+    Only an explicit warmup() call without a size, which cannot do what it is asked, is an error."""
     import dataclasses
+    import logging
 
     no_size = dataclasses.replace(toy_calibration, image_size=None)
-    with pytest.raises(CalibrationError, match="calibration toy has no image size; pass .height, width."):
-        DepthEstimator(constant_model, no_size, warmup=True)
-    with pytest.raises(CalibrationError, match="no calibration was given"):
+    with caplog.at_level(logging.INFO, logger="rresm_infer"):
+        est = DepthEstimator(constant_model, no_size, warmup=True)
         DepthEstimator(constant_model, warmup=True)
-    est = DepthEstimator(constant_model, no_size)  # no warm-up asked: the first predict pays it
-    assert warmups == []
-    with pytest.raises(CalibrationError):
+    assert warmups == [] and not est._rectifiers
+    said = [r.getMessage() for r in caplog.records]
+    assert any("warm-up left to the first pair: toy records no image size" in m for m in said)
+    assert any("warm-up left to the first pair: no calibration was given" in m for m in said)
+    with pytest.raises(CalibrationError, match="calibration toy has no image size; pass .height, width."):
         est.warmup()
     est.warmup((48, 64))
     assert warmups == [(48, 64)] and (64, 48) in est._rectifiers
