@@ -20,6 +20,8 @@ _LAZY = {
     "DepthEstimator": "estimator",
     "StereoResult": "estimator",
     "StereoCalibration": "calibration",
+    "RectifiedCalibration": "calibration",
+    "read_calibration": "calibration",
     "StereoRectifier": "rectification",
     "StereoSession": "session",
     "OutputError": "formats",
@@ -32,7 +34,7 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:
-    from .calibration import StereoCalibration
+    from .calibration import RectifiedCalibration, StereoCalibration, read_calibration
     from .estimator import DepthEstimator, StereoResult
     from .formats import OutputError
     from .rectification import StereoRectifier

@@ -190,3 +190,12 @@ def test_median_depth_warning_quotes_depths_with_doffs(calib_txt, model_factory)
     (w,) = [w for w in r.warnings if w.startswith("median depth")]
     # 150075 / 41.5, / (192 + 40.5) and / (2 + 40.5), by hand.
     assert w.startswith("median depth 3616.3 mm (disparity 1.00 px)") and "645.5..3531 mm" in w
+
+
+def test_the_package_exports_the_calibration_reader():
+    import rresm_infer
+    from rresm_infer import calibration
+
+    assert rresm_infer.read_calibration is calibration.read_calibration
+    assert rresm_infer.RectifiedCalibration is calibration.RectifiedCalibration
+    assert {"read_calibration", "RectifiedCalibration"} <= set(rresm_infer.__all__)
