@@ -66,13 +66,13 @@ class PhotometricRefinement(nn.Module):
         temperature: softmax temperature as a fraction of each pixel's cost spread (mean minus min over offsets).
         floor: added to the scaled spread (cost units: grey levels in [0, 1]) so that a flat cost gives even weights.
         agreement_centre, agreement_width: the photometric agreement (:meth:`refine_with_agreement`) is
-            ``sigmoid((centre - ratio) / width)`` of the residual ratio; measured on Middlebury, KITTI and synthetic
-            pairs, pixels within 1 px of the truth have a median ratio of 0.2-0.45, those off by 3 px or more 0.76-0.9.
-        texture_floor: grey level added to the window's texture before dividing by it (one 8-bit level).
+            ``sigmoid((centre - ratio) / width)`` of the residual ratio (numbers in docs/accuracy.md).
+        texture_floor: grey level added to the window's texture before dividing by it: three 8-bit levels, about
+            sensor noise, so that a window of noise alone (a bare instrument) neither agrees nor disagrees by it.
     """
 
     def __init__(self, radius: int = 4, window: int = 11, temperature: float = 0.2, floor: float = 1e-4,
-                 agreement_centre: float = 0.8, agreement_width: float = 0.1, texture_floor: float = 1.0 / 255.0) -> None:
+                 agreement_centre: float = 1.0, agreement_width: float = 0.1, texture_floor: float = 3.0 / 255.0) -> None:
         super().__init__()
         if radius < 1:
             raise ValueError("the refinement needs at least three offsets (radius >= 1)")

@@ -17,9 +17,9 @@ from .regression import HEAD_CONFIDENCE_DEFINITION, DisparityHead
 
 # What the exported graph's second output is (its metadata confidence_definition).
 CONFIDENCE_DEFINITION = (
-    HEAD_CONFIDENCE_DEFINITION + "; times the photometric agreement sigmoid((0.8 - r) / 0.1), where r is the "
+    HEAD_CONFIDENCE_DEFINITION + "; times the photometric agreement sigmoid((1 - r) / 0.1), where r is the "
     "refinement's softmax-weighted 11x11 zero-mean grey SAD at the refined disparity over the window's mean "
-    "|zero-mean grey| + 1/255: near 0 where the views disagree (half-occlusions, gross errors)"
+    "|zero-mean grey| + 3/255: near 0 where the views disagree (half-occlusions, gross errors)"
 )
 
 

@@ -51,8 +51,8 @@ def refine_reference(left, right, disparity, radius, window, temperature, floor)
             scale = temperature * (inner.mean() - inner.min()) + floor
             weights = np.exp((inner.min() - inner) / scale)
             shift[y, x] = (weights * (offsets[1:-1] + np.array(vertices))).sum() / weights.sum()
-            ratio = (weights * inner).sum() / weights.sum() / (texture[y, x] + 1.0 / 255.0)
-            agreement[y, x] = 1.0 / (1.0 + np.exp(-(0.8 - ratio) / 0.1))
+            ratio = (weights * inner).sum() / weights.sum() / (texture[y, x] + 3.0 / 255.0)
+            agreement[y, x] = 1.0 / (1.0 + np.exp(-(1.0 - ratio) / 0.1))
     return disparity + shift, agreement
 
 
