@@ -21,7 +21,7 @@ from .export_onnx import deployed_parameter_count
 from .rresm import RRESM
 from .train import file_sha256, load_checkpoint
 
-# Where the paper and the release differ, what this project builds, and why (README: "Paper vs release").
+# Where the paper and the release differ, what this project builds, and why (docs/model.md: "Paper vs release").
 CHOICES = {
     "encoder": "trained at 0.3 x lr (release); the paper freezes it, but no pretrained MobileNetV4 file can be "
                "loaded here, so a frozen random encoder would be useless. freeze_encoder=True gives the paper's.",

@@ -132,7 +132,7 @@ class DepthEstimator:
     ``~/.cache/rresm_infer/trt``). ``io_binding`` overrides the default (on for CUDA and TensorRT, off for CPU).
 
     OpenVINO (``pip install 'rresm-infer[openvino]'``): ``providers="openvino"`` runs the same graph through
-    OpenVINO's CPU runtime in f32, ``"openvino-bf16"`` in bf16 (faster, less exact: see the README's Speed section);
+    OpenVINO's CPU runtime in f32, ``"openvino-bf16"`` in bf16 (faster, less exact: docs/openvino.md);
     ``intra_op_threads`` sets its thread count. Neither is ever chosen by ``"auto"``.
 
     ``max_pixels`` (per view, default ``images.DEFAULT_MAX_PIXELS``, DCI 4K) refuses larger images from their header,

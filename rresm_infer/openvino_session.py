@@ -2,7 +2,7 @@
 
 Why a second runtime: onnxruntime's CPU provider runs 3-D convolutions as im2col + GEMM, which with this model's
 8-16 channels is bound by the copies; OpenVINO's CPU plugin (oneDNN) has blocked 3-D kernels and, on CPUs with
-AVX-512 BF16 / AMX, bf16 kernels. Measured on this project's 2-core Xeon at 512x640 (README, Speed): fp32 1.25x
+AVX-512 BF16 / AMX, bf16 kernels. Measured on this project's 2-core Xeon at 512x640 (docs/openvino.md): fp32 1.25x
 onnxruntime's fp32 with the same output to 0.01 px; bf16 2.6x, at a mean disparity change of 0.07-0.13 px (most of
 it the bf16 rounding of the output disparity itself: 8 bits of mantissa are 0.25 px at 40 px and 0.5 px past 64).
 

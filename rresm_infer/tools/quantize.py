@@ -55,7 +55,7 @@ CALIBRATIONS: dict[str, tuple[str, dict]] = {
 
 # --keep-float presets: name fragments of Convs that stay float. "high-res-features": the feature net's stem, its
 # 1/4 and 1/8 stages and its decoder (whose output is what the correlation multiplies); quantising them is most of
-# the int8 graph's disparity change on the real pairs (per-part study in the README), keeping them float costs the
+# the int8 graph's disparity change on the real pairs (per-part study in docs/quantization.md), keeping them float costs the
 # least time of the parts that matter.
 # The fragments start at the network's own modules: graphs traced through RRESM.forward name them /model/feature/...,
 # those traced through forward_with_confidence (two outputs) /feature/...; a fragment matches both.
