@@ -64,14 +64,17 @@ class PhotometricRefinement(nn.Module):
             interpolates between them.
         window: side of the square window the absolute differences are averaged over (odd).
         temperature: softmax temperature as a fraction of each pixel's cost spread (mean minus min over offsets).
-        floor: added to the scaled spread (cost units: grey levels in [0, 1]) so that a flat cost gives even weights.
+        floor: added to the scaled spread (cost units: grey levels in [0, 1]) so that a flat cost gives even weights,
+            and the least curvature a parabola may have. Where the spread is small the softmax is steep in the costs:
+            at 1e-4 it turned onnxruntime's 2e-4 px rounding differences into 1.2e-3 px on 1 % of a random pair's
+            pixels, at 1e-3 into 8.8e-4 (docs/accuracy.md has what it costs).
         agreement_centre, agreement_width: the photometric agreement (:meth:`refine_with_agreement`) is
             ``sigmoid((centre - ratio) / width)`` of the residual ratio (numbers in docs/accuracy.md).
         texture_floor: grey level added to the window's texture before dividing by it: three 8-bit levels, about
             sensor noise, so that a window of noise alone (a bare instrument) neither agrees nor disagrees by it.
     """
 
-    def __init__(self, radius: int = 4, window: int = 11, temperature: float = 0.2, floor: float = 1e-4,
+    def __init__(self, radius: int = 4, window: int = 11, temperature: float = 0.2, floor: float = 1e-3,
                  agreement_centre: float = 1.0, agreement_width: float = 0.1, texture_floor: float = 3.0 / 255.0) -> None:
         super().__init__()
         if radius < 1:

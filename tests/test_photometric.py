@@ -87,7 +87,7 @@ def test_refinement_matches_the_float64_definition():
     with torch.no_grad():
         got, agreement = module.refine_with_agreement(torch.from_numpy(left)[None], torch.from_numpy(right)[None],
                                                       torch.from_numpy(disparity)[None, None])
-    want, want_agreement = refine_reference(left, right, disparity, 2, 5, 0.2, 1e-4)
+    want, want_agreement = refine_reference(left, right, disparity, 2, 5, 0.2, 1e-3)
     np.testing.assert_allclose(got[0, 0].numpy(), want, atol=1e-9, rtol=0)
     np.testing.assert_allclose(agreement[0, 0].numpy(), want_agreement, atol=1e-9, rtol=0)
     assert np.abs(want - disparity).max() > 0.5  # the refinement moved something
