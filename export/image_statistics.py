@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -170,11 +171,11 @@ def markdown_table(rows: Sequence[SetComparison], real_rows: Sequence[tuple[str,
     return head + text
 
 
-def load_real(path: Path, size: tuple[int, int]) -> np.ndarray:
-    """An RGB frame at ``size`` (height, width): area resampling down, cubic up; alpha dropped."""
+def load_real(path: Path, size: tuple[int, int]) -> np.ndarray | None:
+    """An RGB frame at ``size`` (height, width): area resampling down, cubic up; alpha dropped. None: unreadable."""
     raw = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if raw is None:
-        raise SystemExit(f"{path}: not a readable image")
+        return None
     rgb = cv2.cvtColor(raw, cv2.COLOR_BGR2RGB)
     smaller = rgb.shape[0] * rgb.shape[1] < size[0] * size[1]
     return cv2.resize(rgb, (size[1], size[0]), interpolation=cv2.INTER_CUBIC if smaller else cv2.INTER_AREA)
@@ -193,6 +194,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     size = (args.height, args.width)
     real = [load_real(p, size) for p in args.real]
+    for path, image in zip(args.real, real):
+        if image is None:
+            print(f"{path}: not a readable image", file=sys.stderr)
+            raise SystemExit(2)
     rendered = {name: [render_pair(args.seed + i, *size, args.focal, look=LOOKS[name]).left
                        for i in range(args.count)] for name in (args.look or ["textured", "endoscopic"])}
     rows = compare_sets(real, rendered)

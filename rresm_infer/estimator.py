@@ -52,10 +52,9 @@ MAX_MIN_NETWORK_SIDE = 8192
 # Depth PNGs store round(mm * 256) in uint16: anything above this is written as 0 (unknown).
 PNG_MAX_DEPTH_MM = 65535 / PNG_SCALE
 # Pixels whose network confidence (graph output ``confidence``, metadata ``confidence_definition``) is below this
-# are not valid. Measured with the 5500-step checkpoint on the four shared real GT frames (Middlebury Motorcycle,
-# Teddy, Cones, KITTI 000005): 0.8 drops 2.4 % of their GT pixels (at most 4.4 %, KITTI), 94 % of the dropped have
-# an error over 3 px; 0.9 drops 5.4 % (10 % on KITTI) at 88 %. Most gross errors are confident (a wrong single
-# peak): 0.8 removes 10 % of them; the threshold guards against the flat and two-peaked cases, not all errors.
+# are not valid. Measured with the shipped 7000-step graph on the four shared real GT frames (Middlebury Motorcycle,
+# Teddy, Cones, KITTI 000005): 0.8 drops 6.4-8.6 % of their GT pixels, 62 % of the dropped with an error over 3 px,
+# and removes 21-37 % of the gross errors; the EPE of what stays is 0.66-0.78 of the whole.
 DEFAULT_MIN_CONFIDENCE = 0.8
 
 

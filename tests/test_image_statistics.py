@@ -60,3 +60,15 @@ def test_a_rendered_set_equal_to_the_real_one_is_at_distance_zero():
     assert rows[1].colour_w1 < 2.0 and rows[1].gradient_w1 < 0.5
     assert rows[2].colour_w1 > 15.0
     assert "| brighter | 2 |" in st.markdown_table(rows)
+
+
+def test_an_unreadable_real_frame_is_one_line_and_exit_2(tmp_path):
+    import subprocess
+    import sys
+
+    bad = tmp_path / "frame.png"
+    bad.write_bytes(b"not a png")
+    run = subprocess.run([sys.executable, "-m", "export.image_statistics", "--real", str(bad), "--count", "1"],
+                         capture_output=True, text=True)
+    assert run.returncode == 2
+    assert run.stderr.strip() == f"{bad}: not a readable image"
