@@ -24,6 +24,10 @@ class RRESMConfig:
     mamba_d_conv: int = 4
     # Disparity regression
     regression: str = "full"  # "full": release (upsample cost to D x H x W); "quarter": softmax at 1/4, then upsample
+    regression_window: int = 0  # 0: expectation over all planes; r: over the most probable 2r+1 planes (quarter only)
+    regression_sharpness: float = 20.0  # how hard that window is chosen (regression.mode_window_expectation)
+    upsample: str = "bilinear"  # 1/4 -> full of the pred1 head (quarter only): "bilinear" or "convex" (upsample.py)
+    upsample_channels: int = 32  # the convex upsampler's hidden width
     # HFDO (Sec. 3.4)
     use_hfdo: bool = True
     hfdo_channels: int = 32
@@ -50,7 +54,8 @@ CONFIGS: dict[str, RRESMConfig] = {
     # The paper's model as the authors released it (about 11 M parameters).
     "rresm": RRESMConfig(name="rresm"),
     # Sized for CPU training and inference on two cores: same encoder (timm keys, so pretrained weights still load),
-    # narrower matching features, 8 groups, a c = 16 hourglass, regression at 1/4 resolution.
+    # narrower matching features, 8 groups, a c = 16 hourglass, regression at 1/4 resolution within the most probable
+    # +-8 px, upsampled by learned convex weights.
     "rresm_small": RRESMConfig(
         name="rresm_small",
         feature_channels=96,
@@ -58,6 +63,8 @@ CONFIGS: dict[str, RRESMConfig] = {
         groups=8,
         cost_channels=16,
         regression="quarter",
+        regression_window=2,
+        upsample="convex",
         hfdo_channels=16,
     ),
 }

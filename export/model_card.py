@@ -31,16 +31,19 @@ CHOICES = {
     "mamba2_scan": "exact single-chunk SSD closed form in plain tensor ops instead of the CUDA/Triton kernels "
                    "(identical maths; tested against the step-by-step recurrence).",
     "regression": "`rresm`: full-resolution trilinear upsample + softmax over 192 (release); `rresm_small`: "
-                  "softmax at 1/4, a fixed [1 2 1]/4 blur at 1/4 (removes the period-8 checkerboard of the release's k3 "
-                  "stride-2 ConvTranspose3d), then bilinear upsample of the disparity (16x less memory: 1 GB -> 63 MB "
-                  "of probabilities at 1024x1280).",
+                  "softmax at 1/4, the expectation within the most probable +-2 planes (+-8 px, a soft choice: no "
+                  "pull towards the middle of the range by the tails, one surface and not their mean at a two-peaked "
+                  "fuzzy boundary), a fixed [1 2 1]/4 blur at 1/4 (removes the period-8 checkerboard of the release's "
+                  "k3 stride-2 ConvTranspose3d), then a learned convex upsampling (export/upsample.py, RAFT-Stereo's, "
+                  "initialised as bilinear); 16x less memory than the release's (1 GB -> 63 MB of probabilities at "
+                  "1024x1280).",
     "hfdo": "Haar filters are fixed buffers (release: frozen parameters, hence its 30.6 k count); omega = 0.3.",
     "loss": "each stage supervised on its own output (the release's in-place add put stage 2's loss on the "
             "refined map).",
     "pad_multiple": "32 (the encoder's stride); the release asks for multiples of 64.",
     "lr": "1e-3 constant (release); the paper says 1e-4.",
     "photometric_refinement": "beyond both: after HFDO a fixed full-resolution refinement (export/photometric.py): "
-                              "11x11 zero-mean SAD of the grey views at integer offsets -5..5 around d, the "
+                              "11x11 zero-mean SAD of the 3x3-smoothed grey views at integer offsets -5..5 around d, the "
                               "softmax-weighted mean of the per-offset parabola vertices; eval mode only, no weights.",
     "training_disparities": "beyond both: focal lengths 130-1035 px in the synthetic data (disparities from ~3 px).",
 }

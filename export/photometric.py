@@ -67,15 +67,20 @@ class PhotometricRefinement(nn.Module):
         floor: added to the scaled spread (cost units: grey levels in [0, 1]) so that a flat cost gives even weights,
             and the least curvature a parabola may have. Where the spread is small the softmax is steep in the costs:
             at 1e-4 it turned onnxruntime's 2e-4 px rounding differences into 1.2e-3 px on 1 % of a random pair's
-            pixels, at 1e-3 into 8.8e-4 (docs/accuracy.md has what it costs).
+            pixels, at 1e-3 into 8.8e-4 (before ``presmooth``; docs/accuracy.md has what it costs).
         agreement_centre, agreement_width: the photometric agreement (:meth:`refine_with_agreement`) is
             ``sigmoid((centre - ratio) / width)`` of the residual ratio (numbers in docs/accuracy.md).
         texture_floor: grey level added to the window's texture before dividing by it: three 8-bit levels, about
             sensor noise, so that a window of noise alone (a bare instrument) neither agrees nor disagrees by it.
+        presmooth: side of the box the grey views are smoothed by first (1: not at all). Pixel-scale texture makes
+            the warped costs steep in the disparity, and the softmax turns that steepness into amplified rounding
+            differences between runtimes: a 3x3 box took them from 1.4e-3 to 3.5e-4 px on a random pair (99th
+            percentile); real frames, smooth at that scale, barely change (docs/accuracy.md).
     """
 
     def __init__(self, radius: int = 4, window: int = 11, temperature: float = 0.2, floor: float = 1e-3,
-                 agreement_centre: float = 1.0, agreement_width: float = 0.1, texture_floor: float = 3.0 / 255.0) -> None:
+                 agreement_centre: float = 1.0, agreement_width: float = 0.1, texture_floor: float = 3.0 / 255.0,
+                 presmooth: int = 3) -> None:
         super().__init__()
         if radius < 1:
             raise ValueError("the refinement needs at least three offsets (radius >= 1)")
@@ -84,11 +89,12 @@ class PhotometricRefinement(nn.Module):
         self.agreement_centre, self.agreement_width = float(agreement_centre), float(agreement_width)
         self.texture_floor = float(texture_floor)
         self.box = BoxMean(window)
+        self.presmooth = BoxMean(presmooth)
         self.register_buffer("offsets", torch.tensor(list(self.shifts)[1:-1], dtype=torch.float32), persistent=False)
         self.register_buffer("grey", torch.tensor(GREY_WEIGHTS).view(1, 3, 1, 1), persistent=False)
 
     def zero_mean_grey(self, image: torch.Tensor) -> torch.Tensor:
-        g = (image * self.grey).sum(1, keepdim=True)  # [N, 1, H, W]
+        g = self.presmooth((image * self.grey).sum(1, keepdim=True))  # [N, 1, H, W]
         return g - self.box(g)
 
     def costs(self, left: torch.Tensor, right: torch.Tensor,

@@ -33,21 +33,36 @@ class DisparityHead(nn.Module):
     1200-step model without retraining, took its EPE on four held-out synthetic pairs from 1.88 to 1.70 px).
     """
 
-    def __init__(self, c: int, max_disp: int, mode: str = "full") -> None:
+    def __init__(self, c: int, max_disp: int, mode: str = "full", window: int = 0, sharpness: float = 20.0,
+                 upsample: nn.Module | None = None) -> None:
+        """
+        Args:
+            c: channels of the cost features.
+            max_disp: disparities 0..max_disp-1 in full-resolution pixels.
+            mode: "full" or "quarter" (above).
+            window: 0 = the expectation over every plane; r > 0 = :func:`mode_window_expectation` over windows of
+                2 r + 1 planes ("quarter" mode only).
+            sharpness: how hard the window choice is (``mode_window_expectation``'s beta).
+            upsample: "quarter" mode's 1/4 -> full step, given (disparity, context); None = bilinear.
+        """
         super().__init__()
         if mode not in ("full", "quarter"):
             raise ValueError(f"unknown regression mode {mode!r}")
-        self.max_disp, self.mode = max_disp, mode
+        if (window or upsample is not None) and mode != "quarter":
+            raise ValueError("a regression window or a learned upsampling needs mode 'quarter'")
+        self.max_disp, self.mode, self.window, self.sharpness = max_disp, mode, window, float(sharpness)
+        self.upsample = upsample
         self.head = nn.Sequential(convbn3d(c, c), nn.Conv3d(c, 1, 3, 1, 1, bias=False))
         taps = torch.tensor([1.0, 2.0, 1.0]) / 4.0
         # Not in the state dict: a fixed filter, like HFDO's Haar kernels, but nothing a checkpoint needs to carry.
         self.register_buffer("smooth", (taps[:, None] * taps[None, :])[None, None], persistent=False)
 
-    def forward(self, cost: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        centred, offset = self.centred(cost, size)
+    def forward(self, cost: torch.Tensor, size: tuple[int, int], context: torch.Tensor | None = None) -> torch.Tensor:
+        centred, offset = self.centred(cost, size, context)
         return centred + offset  # [N, 1, H, W]
 
-    def centred(self, cost: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    def centred(self, cost: torch.Tensor, size: tuple[int, int],
+                context: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The disparity as (D - m, m), m its per-image mean [N, 1, 1, 1]: the same map, carried centred.
 
         The blur and the bilinear upsample have weights that sum to one, so they pass a constant through and
@@ -56,14 +71,14 @@ class DisparityHead(nn.Module):
         mean; HFDO adds m back last (measured, OpenVINO bf16: mean disparity change 0.065 / 0.133 px -> 0.047 /
         0.042 px on Middlebury / SCARED d1k1; onnxruntime f32 moved by at most 2.3e-5 px).
         """
-        return self.regress(self.probabilities(cost, size), size)
+        return self.regress(self.probabilities(cost, size), size, context)
 
     def centred_with_confidence(
-        self, cost: torch.Tensor, size: tuple[int, int]
+        self, cost: torch.Tensor, size: tuple[int, int], context: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """:meth:`centred` and the confidence [N, 1, H, W] of the same softmax: one head pass for both."""
         prob = self.probabilities(cost, size)
-        centred, offset = self.regress(prob, size)
+        centred, offset = self.regress(prob, size, context)
         return centred, offset, self.confidence(prob, size)
 
     def probabilities(self, cost: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -73,18 +88,27 @@ class DisparityHead(nn.Module):
             logits = F.interpolate(logits, size=(self.max_disp, *size), mode="trilinear", align_corners=False)
         return torch.softmax(logits[:, 0], 1)
 
-    def regress(self, prob: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-        """The soft-argmin of ``prob``, centred as :meth:`centred` returns it."""
+    def regress(self, prob: torch.Tensor, size: tuple[int, int],
+                context: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The soft-argmin of ``prob``, centred as :meth:`centred` returns it; ``context`` [N, C, h, w] feeds a
+        learned upsampling (its weights sum to one too, so centring still commutes with it)."""
         if self.mode == "full":
             values = torch.arange(self.max_disp, dtype=prob.dtype, device=prob.device)
             disp = (prob * values.view(1, -1, 1, 1)).sum(1, keepdim=True)  # [N, 1, H, W]
             offset = disp.mean((2, 3), keepdim=True)  # [N, 1, 1, 1]
             return disp - offset, offset
         scale = self.max_disp / prob.shape[1]
-        values = torch.arange(prob.shape[1], dtype=prob.dtype, device=prob.device) * scale
-        disp = (prob * values.view(1, -1, 1, 1)).sum(1, keepdim=True)  # [N, 1, h, w], full-resolution pixels
+        values = torch.arange(prob.shape[1], dtype=prob.dtype, device=prob.device).view(1, -1, 1, 1) * scale
+        if self.window:
+            disp = mode_window_expectation(prob, values, self.window, self.sharpness)  # [N, 1, h, w]
+        else:
+            disp = (prob * values).sum(1, keepdim=True)  # [N, 1, h, w], full-resolution pixels
         offset = disp.mean((2, 3), keepdim=True)  # [N, 1, 1, 1]
         disp = F.conv2d(F.pad(disp - offset, (1, 1, 1, 1), mode="replicate"), self.smooth)  # [N, 1, h, w]
+        if self.upsample is not None:
+            if context is None:
+                raise ValueError("this head's learned upsampling needs the context feature")
+            return self.upsample(disp, context), offset  # [N, 1, H, W]
         return F.interpolate(disp, size=size, mode="bilinear", align_corners=False), offset  # [N, 1, H, W]
 
     def confidence(self, prob: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -111,3 +135,25 @@ def window_mass(prob: torch.Tensor, radius: int) -> torch.Tensor:
     sums = F.avg_pool3d(prob[:, None], (k, 1, 1), stride=1, padding=(radius, 0, 0), count_include_pad=True) * k
     return sums.amax(2)  # [N, 1, h, w]
 
+
+
+def mode_window_expectation(prob: torch.Tensor, values: torch.Tensor, radius: int, sharpness: float) -> torch.Tensor:
+    """[N, P, h, w] distribution, [1, P, 1, 1] plane values -> [N, 1, h, w]: the expectation within the window of
+    2 radius + 1 planes that holds the most mass, the choice made soft.
+
+    Why: the expectation over every plane is pulled towards the middle of the range by the tails (a + bias at small
+    disparities) and lands between the two peaks of a fuzzy boundary, on neither surface. Each window (centred on
+    a plane) is chosen with weight softmax(sharpness x its mass), each plane weighted by how much of the chosen
+    windows covers it, and the expectation taken under prob x that cover: one window's own expectation where one
+    holds clearly more, a smooth blend where two tie, so the map stays continuous in the probabilities and two
+    runtimes agree to float precision (a hard ArgMax would jump between the peaks). One division, by at least
+    the chosen window's mass: no small denominators.
+    """
+    k = 2 * radius + 1
+
+    def window_sums(x: torch.Tensor) -> torch.Tensor:  # [N, P, h, w] -> sums over the window centred on each plane
+        return F.avg_pool3d(x[:, None], (k, 1, 1), stride=1, padding=(radius, 0, 0), count_include_pad=True)[:, 0] * k
+
+    choice = torch.softmax(sharpness * window_sums(prob), 1)  # [N, P, h, w] over window centres
+    weighted = prob * window_sums(choice)  # [N, P, h, w]: the window is symmetric, so its cover is the same sum
+    return (weighted * values).sum(1, keepdim=True) / weighted.sum(1, keepdim=True)

@@ -14,6 +14,7 @@ from .feature import FeatureNet
 from .hfdo import HFDO
 from .photometric import PhotometricRefinement
 from .regression import HEAD_CONFIDENCE_DEFINITION, DisparityHead
+from .upsample import ConvexUpsample
 
 # What the exported graph's second output is (its metadata confidence_definition).
 CONFIDENCE_DEFINITION = (
@@ -45,8 +46,14 @@ class RRESM(nn.Module):
         mamba = dict(d_state=config.mamba_d_state, d_conv=config.mamba_d_conv, expand=config.mamba_expand)
         self.feature = FeatureNet(config.feature_channels, config.decoder_width)
         self.aggregation = CostAggregation(config.groups, config.cost_channels, config.use_mca, **mamba)
-        self.head0 = DisparityHead(config.cost_channels, config.max_disparity, config.regression)
-        self.head1 = DisparityHead(config.cost_channels, config.max_disparity, config.regression)
+        if config.upsample not in ("bilinear", "convex"):
+            raise ValueError(f"unknown upsample {config.upsample!r}")
+        head = dict(mode=config.regression, window=config.regression_window, sharpness=config.regression_sharpness)
+        self.head0 = DisparityHead(config.cost_channels, config.max_disparity, **head)
+        # The learned upsampling serves the head that reaches the graph; pred0 (training only) stays bilinear.
+        upsample = (ConvexUpsample(self.feature.context_channels, config.upsample_channels)
+                    if config.upsample == "convex" else None)
+        self.head1 = DisparityHead(config.cost_channels, config.max_disparity, upsample=upsample, **head)
         self.hfdo = HFDO(self.feature.context_channels, config.hfdo_channels, config.omega) if config.use_hfdo else None
         self.refine = (PhotometricRefinement(config.refine_radius, config.refine_window)
                        if config.refine_radius > 0 else None)
@@ -56,7 +63,7 @@ class RRESM(nn.Module):
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> Predictions | torch.Tensor:
         size = left.shape[-2:]
         context, cost0, cost1 = self._costs(left, right)
-        centred1, offset1 = self.head1.centred(cost1, size)  # pred1 - its mean, the mean (see DisparityHead.centred)
+        centred1, offset1 = self.head1.centred(cost1, size, context)  # pred1 - its mean, the mean (DisparityHead.centred)
         refined = self._refined(left, right, centred1, offset1, context)
         if not self.training:
             return refined
@@ -71,7 +78,7 @@ class RRESM(nn.Module):
             raise RuntimeError("forward_with_confidence is for eval mode (model.eval())")
         size = left.shape[-2:]
         context, _, cost1 = self._costs(left, right)
-        centred1, offset1, confidence = self.head1.centred_with_confidence(cost1, size)
+        centred1, offset1, confidence = self.head1.centred_with_confidence(cost1, size, context)
         disparity = self._hfdo(centred1, offset1, context)
         if self.refine is None:
             return disparity, confidence

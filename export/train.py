@@ -17,6 +17,7 @@ import os
 import random
 import time
 from contextlib import nullcontext
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -126,7 +127,31 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--bf16", choices=("auto", "on", "off"), default="auto")
     p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="change a config field of --config or of the resumed checkpoint (e.g. upsample=convex); "
+                        "modules the change adds start from their own initialisation, with a fresh optimizer")
     return p.parse_args(argv)
+
+
+def config_changes(assignments: list[str], config) -> dict:
+    """``FIELD=VALUE`` strings -> {field: value}, each value of the field's current type."""
+    known = {f.name for f in fields(config)}
+    changes = {}
+    for item in assignments:
+        name, sep, text = item.partition("=")
+        if not sep or name not in known or name == "name":
+            raise SystemExit(f"--set {item}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(known - {'name'}))}")
+        current = getattr(config, name)
+        if isinstance(current, bool):
+            if text not in ("true", "false"):
+                raise SystemExit(f"--set {item}: {name} is true or false")
+            changes[name] = text == "true"
+        else:
+            try:
+                changes[name] = type(current)(text)
+            except ValueError:
+                raise SystemExit(f"--set {item}: {name} is a {type(current).__name__}") from None
+    return changes
 
 
 def train(args: argparse.Namespace) -> Path:
@@ -152,15 +177,20 @@ def train(args: argparse.Namespace) -> Path:
     if args.resume:
         ckpt = load_checkpoint(args.resume)
         config = type(config).from_dict(ckpt["config"])
+    config = config.with_(**config_changes(args.set, config))
     model = RRESM(config).to(device)
     if device.type == "cuda" and distributed:
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)  # the release's SyncBN
     optimizer = torch.optim.Adam(model.parameter_groups(args.lr), betas=(0.9, 0.999))
     if ckpt is not None:
-        model.load_state_dict(ckpt["state_dict"])
+        missing, unexpected = model.load_state_dict(ckpt["state_dict"], strict=False)
+        if unexpected or (missing and not args.set):
+            raise SystemExit(f"{args.resume}: does not fit config {config.name} (missing {missing[:3]}, "
+                             f"unexpected {unexpected[:3]})")
         if "optimizer" in ckpt:  # a latest.pt: continue where it stopped
-            optimizer.load_state_dict(ckpt["optimizer"])
             start_step = int(ckpt["step"])
+        if "optimizer" in ckpt and not missing:
+            optimizer.load_state_dict(ckpt["optimizer"])
             # Adam's moments carry over, the learning rate is this command's: that is how a run is stepped down.
             for group, fresh in zip(optimizer.param_groups, model.parameter_groups(args.lr)):
                 group["lr"] = fresh["lr"]

@@ -52,9 +52,9 @@ MAX_MIN_NETWORK_SIDE = 8192
 # Depth PNGs store round(mm * 256) in uint16: anything above this is written as 0 (unknown).
 PNG_MAX_DEPTH_MM = 65535 / PNG_SCALE
 # Pixels whose network confidence (graph output ``confidence``, metadata ``confidence_definition``) is below this
-# are not valid. Measured with the shipped 7000-step graph on the four shared real GT frames (Middlebury Motorcycle,
-# Teddy, Cones, KITTI 000005): 0.8 drops 6.4-8.6 % of their GT pixels, 62 % of the dropped with an error over 3 px,
-# and removes 21-37 % of the gross errors; the EPE of what stays is 0.66-0.78 of the whole.
+# are not valid. Measured with the shipped 7975-step graph on the four shared real GT frames (Middlebury Motorcycle,
+# Teddy, Cones, KITTI 000005): 0.8 drops 6.7-7.5 % of their GT pixels, 50-71 % of the dropped with an error over
+# 3 px, and removes 23-33 % of the gross errors; the EPE of what stays is 0.70-0.85 of the whole.
 DEFAULT_MIN_CONFIDENCE = 0.8
 
 

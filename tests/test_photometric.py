@@ -27,12 +27,12 @@ def bilinear_row(row: np.ndarray, x: np.ndarray) -> np.ndarray:
     return row[x0] * (1 - t) + row[x1] * t
 
 
-def refine_reference(left, right, disparity, radius, window, temperature, floor):
-    """The refinement's definition in float64: zero-mean grey, warp per offset, windowed SAD, then per pixel a
-    parabola vertex per offset and their softmax-weighted mean."""
+def refine_reference(left, right, disparity, radius, window, temperature, floor, presmooth=3):
+    """The refinement's definition in float64: grey, smoothed, zero-mean; warp per offset, windowed SAD, then per
+    pixel a parabola vertex per offset and their softmax-weighted mean."""
     grey = np.array([0.299, 0.587, 0.114], dtype=np.float32).astype(np.float64)  # the module's float32 constants
-    gl = np.tensordot(grey, left, 1)
-    gr = np.tensordot(grey, right, 1)
+    gl = box_reference(np.tensordot(grey, left, 1), presmooth)
+    gr = box_reference(np.tensordot(grey, right, 1), presmooth)
     gl, gr = gl - box_reference(gl, window), gr - box_reference(gr, window)
     offsets = np.arange(-radius - 1, radius + 2, dtype=np.float64)
     h, w = gl.shape
@@ -96,8 +96,10 @@ def test_refinement_matches_the_float64_definition():
 
 def test_agreement_is_high_on_a_matching_pair_and_low_on_unrelated_views():
     left, right = textured_pair(48, 96, shift=7.3)
-    # A right view that shows something else: independent noise, nothing of it matches the left view at any shift.
-    other = np.repeat(np.random.default_rng(5).random((1, 48, 96)), 3, axis=0)
+    # A right view that shows something else: independent noise in 4x4 blocks, nothing of it matches the left view
+    # at any shift. (Pixel-wise noise would not do: the 3x3 presmoothing flattens it to a near-textureless view,
+    # which neither agrees nor disagrees: median 0.47.)
+    other = np.repeat(np.kron(np.random.default_rng(6).random((12, 24)), np.ones((4, 4)))[None], 3, axis=0)
     start = torch.full((1, 1, 48, 96), 7.3 + 0.4, dtype=torch.float64)
     module = PhotometricRefinement().double()
     with torch.no_grad():

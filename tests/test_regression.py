@@ -1,10 +1,11 @@
 """Disparity regression heads against a float64 numpy reference: soft-argmin, the 1/4 blur, the upsample."""
 import cv2
 import numpy as np
+import pytest
 import torch
 from torch import nn
 
-from export.regression import DisparityHead
+from export.regression import DisparityHead, mode_window_expectation
 
 
 class _Fixed(nn.Module):
@@ -96,3 +97,45 @@ def test_hfdo_adds_the_offset_after_the_residual():
             hfdo.filter(hfdo.inproj(context)), size=(16, 24), mode="bilinear", align_corners=False))))
         assert torch.allclose(hfdo(d - m, context, m), eq10, atol=1e-12)
         assert torch.allclose(hfdo(d, context), eq10, atol=1e-12)
+
+
+def _window_reference(prob: np.ndarray, values: np.ndarray, radius: int, sharpness: float) -> float:
+    """mode_window_expectation for one pixel, by loops in float64."""
+    planes = len(prob)
+    mass = np.array([sum(prob[i] for i in range(j - radius, j + radius + 1) if 0 <= i < planes) for j in range(planes)])
+    choice = np.exp(sharpness * (mass - mass.max()))
+    choice /= choice.sum()
+    cover = np.array([sum(choice[j] for j in range(i - radius, i + radius + 1) if 0 <= j < planes)
+                      for i in range(planes)])
+    return float((prob * cover * values).sum() / (prob * cover).sum())
+
+
+def test_mode_window_matches_the_loop_reference():
+    rng = np.random.default_rng(5)
+    logits = rng.normal(0, 2, (1, 12, 3, 4))
+    prob = torch.softmax(torch.from_numpy(logits), 1)
+    values = torch.arange(12, dtype=torch.float64).view(1, -1, 1, 1) * 4
+    got = mode_window_expectation(prob, values, 2, 20.0)[0, 0].numpy()
+    p = prob[0].numpy()
+    want = np.array([[_window_reference(p[:, y, x], values.flatten().numpy(), 2, 20.0) for x in range(4)]
+                     for y in range(3)])
+    np.testing.assert_allclose(got, want, atol=1e-9)
+
+
+def test_mode_window_takes_the_stronger_peak_and_drops_the_tail():
+    values = torch.arange(48, dtype=torch.float64).view(1, -1, 1, 1) * 4
+    two = torch.zeros(1, 48, 1, 1, dtype=torch.float64)
+    two[0, 5], two[0, 30] = 0.7, 0.3  # a fuzzy boundary: 20 px and 120 px
+    assert abs(float(mode_window_expectation(two, values, 2, 20.0)) - 20.0) < 0.1
+    assert abs(float((two * values).sum()) - 50.0) < 1e-9  # the plain expectation: on neither surface
+    two[0, 5], two[0, 30] = 0.5, 0.5  # a tie: the midpoint, and no jump on either side of it
+    assert abs(float(mode_window_expectation(two, values, 2, 20.0)) - 70.0) < 1e-6
+    tail = torch.full((1, 48, 1, 1), 0.2 / 47, dtype=torch.float64)
+    tail[0, 2] = 0.8  # 8 px with a uniform tail: the plain expectation is pulled up by 17 px
+    assert abs(float(mode_window_expectation(tail, values, 2, 20.0)) - 8.0) < 0.1
+    assert float((tail * values).sum()) > 25.0
+
+
+def test_window_needs_quarter_mode():
+    with pytest.raises(ValueError, match="quarter"):
+        DisparityHead(4, 48, mode="full", window=2)

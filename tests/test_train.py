@@ -10,7 +10,7 @@ import torch
 from export.config import CONFIGS, get_config
 from export.loss import stage_losses
 from export.rresm import Predictions, RRESM
-from export.train import load_checkpoint, main as train_main
+from export.train import config_changes, load_checkpoint, main as train_main
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -111,3 +111,49 @@ def test_resumed_run_draws_new_samples(tmp_path, monkeypatch):
     seen.clear()
     train_main(args(tmp_path / "b", 2))
     assert seen[:2] == first  # and the order is still deterministic for a seed
+
+
+def test_config_changes_take_each_fields_type():
+    config = get_config("rresm_small")
+    assert config_changes(["upsample=bilinear", "regression_window=0", "omega=0.5", "use_mca=false"], config) == {
+        "upsample": "bilinear", "regression_window": 0, "omega": 0.5, "use_mca": False}
+    for bad in ("upsample", "nonsense=1", "name=x", "regression_window=two", "use_mca=yes"):
+        with pytest.raises(SystemExit, match="--set"):
+            config_changes([bad], config)
+
+
+def test_resume_with_a_new_module_keeps_the_trained_weights(tmp_path):
+    """A bilinear checkpoint resumed with upsample=convex: the old weights carry over, the upsampler starts as
+    bilinear interpolation, the step count goes on and the optimizer starts afresh."""
+    start = tmp_path / "bilinear"
+    train_main(_train_args(start, 1) + ["--set", "upsample=bilinear"])
+    old = load_checkpoint(start / "latest.pt")
+    assert old["config"]["upsample"] == "bilinear"
+    grown = tmp_path / "convex"
+    train_main(_train_args(grown, 2) + ["--resume", str(start / "latest.pt"), "--set", "upsample=convex", "--lr", "0"])
+    new = load_checkpoint(grown / "latest.pt")
+    assert new["step"] == 2 and new["config"]["upsample"] == "convex"
+    assert any(k.startswith("head1.upsample.") for k in new["state_dict"])
+    shared = [k for k in old["state_dict"] if "num_batches_tracked" not in k and "running_" not in k]
+    assert all(torch.equal(old["state_dict"][k], new["state_dict"][k]) for k in shared)  # lr 0: nothing moved
+    with pytest.raises(SystemExit, match="does not fit"):  # weights the config has no place for
+        train_main(_train_args(tmp_path / "strict", 3) + ["--resume", str(grown / "latest.pt"), "--set",
+                                                          "upsample=bilinear"])
+
+
+def test_averaged_checkpoint_is_the_elementwise_mean(tmp_path):
+    from export.average_checkpoints import average_checkpoints, main as average_main
+
+    config = get_config("rresm_small").to_dict()
+    a = {"config": config, "step": 1, "state_dict": {"w": torch.tensor([1.0, 2.0]), "n": torch.tensor(3)}}
+    b = {"config": config, "step": 2, "state_dict": {"w": torch.tensor([3.0, 6.0]), "n": torch.tensor(5)}}
+    mean = average_checkpoints([a, b])
+    assert torch.equal(mean["state_dict"]["w"], torch.tensor([2.0, 4.0])) and int(mean["state_dict"]["n"]) == 5
+    assert mean["step"] == 2
+    with pytest.raises(ValueError, match="configs"):
+        average_checkpoints([a, {**b, "config": {**config, "upsample": "bilinear"}}])
+    for name, ck in (("a.pt", a), ("b.pt", {**b, "optimizer": {"state": {}}})):
+        torch.save(ck, tmp_path / name)
+    average_main([str(tmp_path / "m.pt"), str(tmp_path / "a.pt"), str(tmp_path / "b.pt")])
+    written = load_checkpoint(tmp_path / "m.pt")
+    assert "optimizer" not in written and torch.equal(written["state_dict"]["w"], torch.tensor([2.0, 4.0]))
