@@ -131,10 +131,14 @@ def window_mass(prob: torch.Tensor, radius: int) -> torch.Tensor:
     A flat or two-peaked distribution gives a low mass, one sharp peak a mass near 1. Plain ops: an AveragePool
     along the planes and a ReduceMax.
     """
-    k = 2 * radius + 1
-    sums = F.avg_pool3d(prob[:, None], (k, 1, 1), stride=1, padding=(radius, 0, 0), count_include_pad=True) * k
-    return sums.amax(2)  # [N, 1, h, w]
+    return window_sums(prob, radius).amax(1, keepdim=True)  # [N, 1, h, w]
 
+
+def window_sums(x: torch.Tensor, radius: int) -> torch.Tensor:
+    """[N, P, h, w] -> [N, P, h, w]: the sum over the 2 radius + 1 planes centred on each plane (zeros beyond the
+    ends); one AveragePool along the planes."""
+    k = 2 * radius + 1
+    return F.avg_pool3d(x[:, None], (k, 1, 1), stride=1, padding=(radius, 0, 0), count_include_pad=True)[:, 0] * k
 
 
 def mode_window_expectation(prob: torch.Tensor, values: torch.Tensor, radius: int, sharpness: float) -> torch.Tensor:
@@ -149,11 +153,6 @@ def mode_window_expectation(prob: torch.Tensor, values: torch.Tensor, radius: in
     runtimes agree to float precision (a hard ArgMax would jump between the peaks). One division, by at least
     the chosen window's mass: no small denominators.
     """
-    k = 2 * radius + 1
-
-    def window_sums(x: torch.Tensor) -> torch.Tensor:  # [N, P, h, w] -> sums over the window centred on each plane
-        return F.avg_pool3d(x[:, None], (k, 1, 1), stride=1, padding=(radius, 0, 0), count_include_pad=True)[:, 0] * k
-
-    choice = torch.softmax(sharpness * window_sums(prob), 1)  # [N, P, h, w] over window centres
-    weighted = prob * window_sums(choice)  # [N, P, h, w]: the window is symmetric, so its cover is the same sum
+    choice = torch.softmax(sharpness * window_sums(prob, radius), 1)  # [N, P, h, w] over window centres
+    weighted = prob * window_sums(choice, radius)  # [N, P, h, w]: the window is symmetric, its cover the same sum
     return (weighted * values).sum(1, keepdim=True) / weighted.sum(1, keepdim=True)
