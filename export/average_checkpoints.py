@@ -1,10 +1,13 @@
 """Average the weights of checkpoints of one run (stochastic weight averaging over saved steps).
 
-    python -m export.average_checkpoints OUT.pt RUN/keep/model_2200.pt RUN/keep/model_2300.pt ...
+    python -m export.average_checkpoints OUT.pt RUN/keep/model_2200.pt RUN/keep/model_2300.pt ... \
+        [--set refine_window=15 --set refine_temperature=0.1]
 
 At a constant learning rate the checkpoints of one run scatter around a minimum, and single ones scored far apart
 on real frames (Teddy 2.34-2.76 px between steps 100 apart); their mean sits nearer its centre. Float tensors are
 averaged (BatchNorm statistics too); integer buffers (batch counters) and the metadata are the last checkpoint's.
+``--set`` changes the photometric refinement's settings in the written config: that stage has no weights and runs
+in eval mode only, so training never saw them and they can be chosen here, on the averaged weights.
 """
 from __future__ import annotations
 
@@ -13,7 +16,10 @@ from pathlib import Path
 
 import torch
 
-from .train import load_checkpoint, save_atomic
+from .config import RRESMConfig
+from .train import config_changes, load_checkpoint, save_atomic
+
+EVAL_ONLY_PREFIX = "refine_"
 
 
 def average_checkpoints(checkpoints: list[dict]) -> dict:
@@ -29,12 +35,24 @@ def average_checkpoints(checkpoints: list[dict]) -> dict:
     return {**checkpoints[-1], "state_dict": state}
 
 
+def with_eval_settings(checkpoint: dict, assignments: list[str]) -> dict:
+    """``checkpoint`` with ``FIELD=VALUE`` applied to its config; only the refinement's fields (no weights)."""
+    config = RRESMConfig.from_dict(checkpoint["config"])
+    for item in assignments:
+        if not item.startswith(EVAL_ONLY_PREFIX):
+            raise SystemExit(f"--set {item}: only the refinement's eval-only fields ({EVAL_ONLY_PREFIX}*) change here")
+    changes = config_changes(assignments, config)
+    return {**checkpoint, "config": {**checkpoint["config"], **changes}}
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("out", type=Path)
     p.add_argument("checkpoints", type=Path, nargs="+", help="model.pt or latest.pt files of one run, oldest first")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a refinement setting (refine_*) for the written config; repeatable")
     args = p.parse_args(argv)
-    averaged = average_checkpoints([load_checkpoint(c) for c in args.checkpoints])
+    averaged = with_eval_settings(average_checkpoints([load_checkpoint(c) for c in args.checkpoints]), args.set)
     averaged.pop("optimizer", None)  # Adam's moments belong to one point, not to the mean
     save_atomic(averaged, args.out)
     print(f"wrote {args.out}: mean of {len(args.checkpoints)} checkpoints, step {averaged.get('step')}")

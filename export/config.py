@@ -35,6 +35,8 @@ class RRESMConfig:
     # Photometric refinement (beyond the paper, export/photometric.py): fixed, eval mode only; radius 0 turns it off
     refine_radius: int = 4
     refine_window: int = 11
+    refine_temperature: float = 0.2  # softmax temperature, a fraction of each pixel's cost spread
+    refine_shift: int = 1  # shiftable windows: the least cost over window centres within refine_shift // 2 px
     # Graph contract
     pad_multiple: int = 32
 
@@ -55,7 +57,7 @@ CONFIGS: dict[str, RRESMConfig] = {
     "rresm": RRESMConfig(name="rresm"),
     # Sized for CPU training and inference on two cores: same encoder (timm keys, so pretrained weights still load),
     # narrower matching features, 8 groups, a c = 16 hourglass, regression at 1/4 resolution within the most probable
-    # +-8 px, upsampled by learned convex weights.
+    # +-8 px, upsampled by learned convex weights; the refinement with 15x15 shiftable windows.
     "rresm_small": RRESMConfig(
         name="rresm_small",
         feature_channels=96,
@@ -66,6 +68,9 @@ CONFIGS: dict[str, RRESMConfig] = {
         regression_window=2,
         upsample="convex",
         hfdo_channels=16,
+        refine_window=15,
+        refine_temperature=0.1,
+        refine_shift=5,
     ),
 }
 

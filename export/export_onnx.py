@@ -5,7 +5,7 @@
 The graph's contract, which the runtime relies on:
   inputs  ``left``, ``right``: float32 [N, 3, H, W], RGB in [0, 1]; N, H, W dynamic, H and W multiples of pad_multiple
   outputs ``disparity``: float32 [N, 1, H, W], pixels, left view, at input resolution;
-          ``confidence``: float32 [N, 1, H, W] in [0, 1], the same grid (export/rresm.py's CONFIDENCE_DEFINITION)
+          ``confidence``: float32 [N, 1, H, W] in [0, 1], the same grid (export/rresm.py's confidence_definition)
   ``metadata_props``: model_name, model_version, config, config_json, max_disparity, pad_multiple, input_color_order,
   input_range, source_checkpoint_sha256, training_data, training_steps, min_network_side, confidence_definition,
   graph_rewrites
@@ -28,7 +28,8 @@ import torch
 
 from rresm_infer.tools.optimize import optimize_model
 
-from .rresm import CONFIDENCE_DEFINITION, RRESM
+from .config import RRESMConfig
+from .rresm import RRESM, confidence_definition
 from .train import build_model, file_sha256, load_checkpoint
 
 OPSET = 17
@@ -175,7 +176,7 @@ def checkpoint_metadata(ckpt_path: str | Path, ckpt: dict, version: str) -> dict
         "training_data": str(ckpt.get("training_data", "none (untrained)")),
         "training_steps": str(ckpt.get("step", 0)),
         "min_network_side": str(RECOMMENDED_MIN_SIDE_PX),
-        "confidence_definition": CONFIDENCE_DEFINITION,
+        "confidence_definition": confidence_definition(RRESMConfig.from_dict(config)),
     }
 
 

@@ -43,8 +43,10 @@ CHOICES = {
     "pad_multiple": "32 (the encoder's stride); the release asks for multiples of 64.",
     "lr": "1e-3 constant (release); the paper says 1e-4.",
     "photometric_refinement": "beyond both: after HFDO a fixed full-resolution refinement (export/photometric.py): "
-                              "11x11 zero-mean SAD of the 3x3-smoothed grey views at integer offsets -5..5 around d, the "
-                              "softmax-weighted mean of the per-offset parabola vertices; eval mode only, no weights.",
+                              "15x15 zero-mean SAD of the 3x3-smoothed grey views at integer offsets -5..5 around d, "
+                              "the least over the 5x5 window positions around each pixel, the softmax-weighted mean "
+                              "of the per-offset parabola vertices (temperature 0.1 of each pixel's cost spread); "
+                              "eval mode only, no weights.",
     "training_disparities": "beyond both: focal lengths 130-1035 px in the synthetic data (disparities from ~3 px).",
 }
 

@@ -4,7 +4,8 @@ The network's disparity comes from a cost volume at 1/4 resolution; its sub-pixe
 reaches full resolution only through an upsample and HFDO's residual. This stage goes back to the pixels: it warps
 the right view by ``d + o`` for the integer offsets ``o`` in ``[-radius, radius]``, scores each offset
 by an ``window`` x ``window`` mean of absolute differences of the grey images with their local mean removed
-(zero-mean SAD, robust to the gain and colour differences between two endoscope cameras), puts a parabola through
+(zero-mean SAD, robust to the gain and colour differences between two endoscope cameras), optionally takes the least
+such mean over the windows shifted by up to ``shift // 2`` px (shiftable windows), puts a parabola through
 each offset's cost and its neighbours' and moves the disparity to the softmax-weighted mean of the parabolas'
 vertices. No weights: average pools, gathers, reductions and exponentials, so the graph stays plain ONNX. Not in
 the release, and not trained: it runs in eval mode only.
@@ -15,6 +16,10 @@ answers up to 7 px apart on 1 % of the pixels of a random pair. The softmax is c
 temperature follows each pixel's own cost spread (mean minus min), so a clear minimum decides, while a flat cost
 (no texture: no evidence) spreads the weights evenly over the symmetric offsets and leaves the disparity as it was.
 The vertices carry the sub-pixel part: a softmax over integer offsets alone pulls every answer towards an integer.
+
+Shiftable windows (Scharstein and Szeliski 2002, Sec. 4) let a pixel near a depth edge be scored by a window that
+lies on its own side of it, the classic remedy for foreground fattening; here they lowered the EPE mostly away from
+edges (docs/accuracy.md). They are one MaxPool of the negated costs: plain ONNX, continuous in the costs.
 """
 from __future__ import annotations
 
@@ -76,11 +81,14 @@ class PhotometricRefinement(nn.Module):
             the warped costs steep in the disparity, and the softmax turns that steepness into amplified rounding
             differences between runtimes: a 3x3 box took them from 1.4e-3 to 3.5e-4 px on a random pair (99th
             percentile); real frames, smooth at that scale, barely change (docs/accuracy.md).
+        shift: side of the square of window centres around each pixel whose least cost each offset takes (odd; 1:
+            the centred window only). The agreement still scores the centred window: a shifted one could step off a
+            half-occlusion and hide its mismatch.
     """
 
     def __init__(self, radius: int = 4, window: int = 11, temperature: float = 0.2, floor: float = 1e-3,
                  agreement_centre: float = 1.0, agreement_width: float = 0.1, texture_floor: float = 3.0 / 255.0,
-                 presmooth: int = 3) -> None:
+                 presmooth: int = 3, shift: int = 1) -> None:
         super().__init__()
         if radius < 1:
             raise ValueError("the refinement needs at least three offsets (radius >= 1)")
@@ -88,6 +96,9 @@ class PhotometricRefinement(nn.Module):
         self.temperature, self.floor = float(temperature), float(floor)
         self.agreement_centre, self.agreement_width = float(agreement_centre), float(agreement_width)
         self.texture_floor = float(texture_floor)
+        if shift < 1 or shift % 2 == 0:
+            raise ValueError(f"shift must be odd and >= 1, got {shift}")
+        self.shift = int(shift)
         self.box = BoxMean(window)
         self.presmooth = BoxMean(presmooth)
         self.register_buffer("offsets", torch.tensor(list(self.shifts)[1:-1], dtype=torch.float32), persistent=False)
@@ -107,6 +118,13 @@ class PhotometricRefinement(nn.Module):
         warped = shifted_samples(gr, columns, self.shifts)
         return self.box(torch.cat([(gl - warped[j]).abs() for j in self.shifts], 1)), self.box(gl.abs())
 
+    def shifted_minimum(self, cost: torch.Tensor) -> torch.Tensor:
+        """[N, K, H, W] centred-window costs -> the least over the ``shift`` x ``shift`` window centres around each
+        pixel that lie in the image (MaxPool's padding never wins a max)."""
+        if self.shift == 1:
+            return cost
+        return -F.max_pool2d(-cost, self.shift, stride=1, padding=self.shift // 2)
+
     def forward(self, left: torch.Tensor, right: torch.Tensor, disparity: torch.Tensor) -> torch.Tensor:
         return self.refine_with_agreement(left, right, disparity)[0]
 
@@ -117,7 +135,8 @@ class PhotometricRefinement(nn.Module):
         residual ratio, the softmax-weighted window cost over the window's texture, which does not depend on the
         image's contrast. A textureless window has no residual and no texture: it agrees, and the network's
         confidence decides there."""
-        cost, texture = self.costs(left, right, disparity)  # [N, K + 2, H, W]: the offsets and one more either side
+        centred, texture = self.costs(left, right, disparity)  # [N, K + 2, H, W]: the offsets and one more either side
+        cost = self.shifted_minimum(centred)
         c0, c1, c2 = cost[:, :-2], cost[:, 1:-1], cost[:, 2:]  # [N, K, H, W] each: neighbours of every offset
         # Vertex of the parabola through each offset's cost and its neighbours' (|vertex| <= 1/2 px).
         vertex = (0.5 * (c0 - c2) / (c0 - 2.0 * c1 + c2).clamp_min(self.floor)).clamp(-0.5, 0.5)
@@ -128,7 +147,7 @@ class PhotometricRefinement(nn.Module):
         weights = torch.exp((lowest - c1) / scale)  # [N, K, H, W]
         total = weights.sum(1, keepdim=True)
         position = self.offsets.view(1, -1, 1, 1) + vertex
-        residual = (weights * c1).sum(1, keepdim=True) / total  # the expected cost under the same weights
+        residual = (weights * centred[:, 1:-1]).sum(1, keepdim=True) / total  # expected centred cost, same weights
         ratio = residual / (texture + self.texture_floor)
         agreement = torch.sigmoid((self.agreement_centre - ratio) / self.agreement_width)
         return disparity + (weights * position).sum(1, keepdim=True) / total, agreement

@@ -16,12 +16,16 @@ from .photometric import PhotometricRefinement
 from .regression import HEAD_CONFIDENCE_DEFINITION, DisparityHead
 from .upsample import ConvexUpsample
 
-# What the exported graph's second output is (its metadata confidence_definition).
-CONFIDENCE_DEFINITION = (
-    HEAD_CONFIDENCE_DEFINITION + "; times the photometric agreement sigmoid((1 - r) / 0.1), where r is the "
-    "refinement's softmax-weighted 11x11 zero-mean grey SAD at the refined disparity over the window's mean "
-    "|zero-mean grey| + 3/255: near 0 where the views disagree (half-occlusions, gross errors)"
-)
+
+def confidence_definition(config: RRESMConfig) -> str:
+    """What the exported graph's second output is (its metadata confidence_definition)."""
+    if config.refine_radius <= 0:
+        return HEAD_CONFIDENCE_DEFINITION
+    w = config.refine_window
+    return (HEAD_CONFIDENCE_DEFINITION + "; times the photometric agreement sigmoid((1 - r) / 0.1), where r is the "
+            f"refinement's softmax-weighted {w}x{w} zero-mean grey SAD at the refined disparity over the window's "
+            "mean |zero-mean grey| + 3/255: near 0 where the views disagree (half-occlusions, gross errors)")
+
 
 
 class Predictions(NamedTuple):
@@ -55,7 +59,8 @@ class RRESM(nn.Module):
                     if config.upsample == "convex" else None)
         self.head1 = DisparityHead(config.cost_channels, config.max_disparity, upsample=upsample, **head)
         self.hfdo = HFDO(self.feature.context_channels, config.hfdo_channels, config.omega) if config.use_hfdo else None
-        self.refine = (PhotometricRefinement(config.refine_radius, config.refine_window)
+        self.refine = (PhotometricRefinement(config.refine_radius, config.refine_window, config.refine_temperature,
+                                             shift=config.refine_shift)
                        if config.refine_radius > 0 else None)
         if config.freeze_encoder:
             self.feature.encoder.requires_grad_(False)

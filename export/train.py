@@ -150,7 +150,7 @@ def config_changes(assignments: list[str], config) -> dict:
             try:
                 changes[name] = type(current)(text)
             except ValueError:
-                raise SystemExit(f"--set {item}: {name} is a {type(current).__name__}") from None
+                raise SystemExit(f"--set {item}: {name} takes {type(current).__name__} values") from None
     return changes
 
 

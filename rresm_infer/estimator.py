@@ -11,7 +11,8 @@ import logging
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -26,7 +27,7 @@ from .depth import depth_and_valid, image_evidence, points_from_disparity, q_mat
 from .errors import CalibrationError, ImageError, InferenceError
 from .formats import PNG_SCALE
 from .images import DEFAULT_MAX_PIXELS, check_color_order, check_max_pixels, convert_color_order, load_pair
-from .padding import network_size, pad_to_multiple, padding_for, resize_disparity, resize_image, unpad
+from .padding import Padding, network_size, pad_to_multiple, padding_for, resize_disparity, resize_image, unpad
 from .rectification import MAX_CACHED_RECTIFIERS, StereoRectifier
 from .session import default_model_path, int_metadata, open_session
 
@@ -52,10 +53,18 @@ MAX_MIN_NETWORK_SIDE = 8192
 # Depth PNGs store round(mm * 256) in uint16: anything above this is written as 0 (unknown).
 PNG_MAX_DEPTH_MM = 65535 / PNG_SCALE
 # Pixels whose network confidence (graph output ``confidence``, metadata ``confidence_definition``) is below this
-# are not valid. Measured with the shipped 7975-step graph on the four shared real GT frames (Middlebury Motorcycle,
-# Teddy, Cones, KITTI 000005): 0.8 drops 6.7-7.5 % of their GT pixels, 50-71 % of the dropped with an error over
-# 3 px, and removes 23-33 % of the gross errors; the EPE of what stays is 0.70-0.85 of the whole.
+# are not valid. Measured with the shipped 9200-step graph on the four shared real GT frames (Middlebury Motorcycle,
+# Teddy, Cones, KITTI 000005): 0.8 drops 7.3-11.9 % of their GT pixels, 48-69 % of the dropped with an error over
+# 3 px; the EPE of what stays is 0.67-0.75 of the whole.
 DEFAULT_MIN_CONFIDENCE = 0.8
+
+
+@contextmanager
+def _timed(timings: dict[str, float], stage: str) -> Iterator[None]:
+    """Writes the block's wall time (ms) to ``timings[stage]``."""
+    start = time.perf_counter()
+    yield
+    timings[stage] = (time.perf_counter() - start) * 1e3
 
 
 def _frozen(a: np.ndarray | None) -> np.ndarray | None:
@@ -263,64 +272,36 @@ class DepthEstimator:
     def predict(self, left: ImageSource, right: ImageSource) -> StereoResult:
         """Disparity, depth and validity of one pair; each view is a file path or a uint8/uint16 image array."""
         timings: dict[str, float] = {}
-        for side, source in (("left", left), ("right", right)):
-            check_image_source(source, side)
-        left_img, right_img = load_pair(left, right, self.color_order, self.max_pixels)
+        left_img, right_img = self._load(left, right)
         h, w = left_img.shape[:2]
-        if self._image_size not in (None, (w, h)):
-            cw, ch = self._image_size  # type: ignore[misc]
-            raise ImageError(
-                f"images are {w}x{h} but the calibration {self._source} is for {cw}x{ch}",
-                left if not isinstance(left, np.ndarray) else None,
-            )
         net_size = self.network_size(w, h)
         warnings = _input_warnings(left_img, right_img, net_size, self.scale)
-
-        t0 = time.perf_counter()
-        rect: StereoRectifier | None = None
-        if isinstance(self.calibration, StereoCalibration):
-            rect = self.rectifier((w, h))
-            left_r, right_r = rect.rectify(left_img, right_img)
-        else:
-            # Copies: the result freezes its arrays, and these may be the caller's own.
-            left_r, right_r = left_img.copy(), right_img.copy()
-        t1 = time.perf_counter()
-        timings["rectify"] = (t1 - t0) * 1e3
+        with _timed(timings, "rectify"):
+            rect, left_r, right_r = self._rectify(left_img, right_img)
         window = rect.valid_left() if rect is not None else None
         content = image_evidence(left_r) if window is None else window & image_evidence(left_r)
         alignment: AlignmentCheck | None = None
         if self.alignment_check:
-            alignment = check_alignment(left_r, right_r, content, rectifier=rect)
+            with _timed(timings, "alignment"):
+                alignment = check_alignment(left_r, right_r, content, rectifier=rect)
             warnings += alignment.warnings()
-            t1b = time.perf_counter()
-            timings["alignment"] = (t1b - t1) * 1e3
-            t1 = t1b
-
-        batch_l, pad = pad_to_multiple(self._to_network(left_r, net_size), self.session.pad_multiple)
-        batch_r, _ = pad_to_multiple(self._to_network(right_r, net_size), self.session.pad_multiple)
-        t2 = time.perf_counter()
-        timings["preprocess"] = (t2 - t1) * 1e3
-
-        raw, raw_confidence = _run_network(self.session, batch_l, batch_r)
-        t3 = time.perf_counter()
-        timings["inference"] = (t3 - t2) * 1e3
-        net_disparity = self._finite(unpad(raw, pad)[0, 0], "disparities")  # the padded border is not ours to judge
-        disparity = resize_disparity(net_disparity, (w, h))
-        confidence = None
-        if raw_confidence is not None:
-            net_confidence = self._finite(unpad(raw_confidence, pad)[0, 0], "confidences")
-            confidence = resize_confidence(net_confidence, (w, h))
-        # max_disparity is in network pixels; at input resolution it grows with the same width ratio.
-        max_disp = self.session.max_disparity * (w / net_size[0])
-        valid = valid_disparity(disparity, max_disp, content)
-        if confidence is not None:
-            valid &= confidence >= self.min_confidence
-        focal, baseline, doffs, Q = self._geometry(rect, w, h)
-        depth = None
-        if focal is not None:
-            depth, valid = depth_and_valid(disparity, focal, baseline, valid, doffs)
-        warnings += _output_warnings(disparity, depth, valid, content, max_disp, focal, baseline, doffs)
-        timings["depth"] = (time.perf_counter() - t3) * 1e3
+        with _timed(timings, "preprocess"):
+            batch_l, pad = pad_to_multiple(self._to_network(left_r, net_size), self.session.pad_multiple)
+            batch_r, _ = pad_to_multiple(self._to_network(right_r, net_size), self.session.pad_multiple)
+        with _timed(timings, "inference"):
+            raw = _run_network(self.session, batch_l, batch_r)
+        with _timed(timings, "depth"):
+            disparity, confidence = self._input_resolution(raw, pad, (w, h))
+            # max_disparity is in network pixels; at input resolution it grows with the same width ratio.
+            max_disp = self.session.max_disparity * (w / net_size[0])
+            valid = valid_disparity(disparity, max_disp, content)
+            if confidence is not None:
+                valid &= confidence >= self.min_confidence
+            focal, baseline, doffs, Q = self._geometry(rect, w, h)
+            depth = None
+            if focal is not None:
+                depth, valid = depth_and_valid(disparity, focal, baseline, valid, doffs)
+            warnings += _output_warnings(disparity, depth, valid, content, max_disp, focal, baseline, doffs)
         for message in warnings:
             log.warning("%s: %s", left if not isinstance(left, np.ndarray) else "pair", message)
 
@@ -343,6 +324,39 @@ class DepthEstimator:
             doffs_px=doffs,
             _rectifier=rect,
         )
+
+    def _load(self, left: ImageSource, right: ImageSource) -> tuple[np.ndarray, np.ndarray]:
+        """Both views decoded in the estimator's colour order, checked against each other and the calibration."""
+        for side, source in (("left", left), ("right", right)):
+            check_image_source(source, side)
+        left_img, right_img = load_pair(left, right, self.color_order, self.max_pixels)
+        h, w = left_img.shape[:2]
+        if self._image_size not in (None, (w, h)):
+            cw, ch = self._image_size  # type: ignore[misc]
+            raise ImageError(
+                f"images are {w}x{h} but the calibration {self._source} is for {cw}x{ch}",
+                left if not isinstance(left, np.ndarray) else None,
+            )
+        return left_img, right_img
+
+    def _rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[StereoRectifier | None, np.ndarray, np.ndarray]:
+        """(the rectifier or None, rectified left, rectified right); without a calibration the views as given."""
+        if not isinstance(self.calibration, StereoCalibration):
+            # Copies: the result freezes its arrays, and these may be the caller's own.
+            return None, left.copy(), right.copy()
+        h, w = left.shape[:2]
+        rect = self.rectifier((w, h))
+        return (rect, *rect.rectify(left, right))
+
+    def _input_resolution(self, raw: tuple[np.ndarray, np.ndarray | None], pad: Padding,
+                          size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray | None]:
+        """The network's (disparity, confidence or None) unpadded, checked finite (the padded border is not ours to
+        judge) and resized to the input's (width, height)."""
+        raw_disparity, raw_confidence = raw
+        disparity = resize_disparity(self._finite(unpad(raw_disparity, pad)[0, 0], "disparities"), size)
+        if raw_confidence is None:
+            return disparity, None
+        return disparity, resize_confidence(self._finite(unpad(raw_confidence, pad)[0, 0], "confidences"), size)
 
     def network_size(self, width: int, height: int) -> tuple[int, int]:
         """(width, height) the network runs at for input images of ``width`` x ``height``."""

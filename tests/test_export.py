@@ -9,7 +9,7 @@ import torch
 from export.config import get_config
 from export.export_onnx import (PARITY_CONFIDENCE_MAX, check_graph, checkpoint_metadata, deployed_parameter_count,
                                 export_model, parity, real_pair)
-from export.rresm import CONFIDENCE_DEFINITION, RRESM
+from export.rresm import RRESM, confidence_definition
 from export.train import file_sha256, load_checkpoint
 
 
@@ -97,7 +97,8 @@ def test_metadata(exported):
     assert meta["source_checkpoint_sha256"] == file_sha256(ckpt_path)
     assert meta["training_data"] == "none" and meta["model_version"] == "0.0.test"
     assert json.loads(meta["config_json"])["groups"] == 8
-    assert meta["confidence_definition"] == CONFIDENCE_DEFINITION
+    assert meta["confidence_definition"] == confidence_definition(get_config("rresm_small"))
+    assert "softmax-weighted 15x15 zero-mean grey SAD" in meta["confidence_definition"]
 
 
 def test_no_dead_weights(exported):

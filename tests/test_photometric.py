@@ -27,9 +27,17 @@ def bilinear_row(row: np.ndarray, x: np.ndarray) -> np.ndarray:
     return row[x0] * (1 - t) + row[x1] * t
 
 
-def refine_reference(left, right, disparity, radius, window, temperature, floor, presmooth=3):
-    """The refinement's definition in float64: grey, smoothed, zero-mean; warp per offset, windowed SAD, then per
-    pixel a parabola vertex per offset and their softmax-weighted mean."""
+def shifted_minimum_reference(a: np.ndarray, size: int) -> np.ndarray:
+    """The least value over the size x size neighbours of each pixel that lie inside the image, one pixel at a time."""
+    h, w = a.shape
+    r = size // 2
+    return np.array([[a[max(0, y - r):y + r + 1, max(0, x - r):x + r + 1].min() for x in range(w)] for y in range(h)])
+
+
+def refine_reference(left, right, disparity, radius, window, temperature, floor, presmooth=3, shift=1):
+    """The refinement's definition in float64: grey, smoothed, zero-mean; warp per offset, windowed SAD (the least
+    over the shifted windows), then per pixel a parabola vertex per offset and their softmax-weighted mean; the
+    agreement from the centred windows' costs."""
     grey = np.array([0.299, 0.587, 0.114], dtype=np.float32).astype(np.float64)  # the module's float32 constants
     gl = box_reference(np.tensordot(grey, left, 1), presmooth)
     gr = box_reference(np.tensordot(grey, right, 1), presmooth)
@@ -41,19 +49,21 @@ def refine_reference(left, right, disparity, radius, window, temperature, floor,
         warped = np.stack([bilinear_row(gr[y], np.arange(w) - disparity[y] - o) for y in range(h)])
         costs.append(box_reference(np.abs(gl - warped), window))
     texture = box_reference(np.abs(gl), window)
-    shift, agreement = np.zeros((h, w)), np.zeros((h, w))
+    shifted = [shifted_minimum_reference(cost, shift) for cost in costs]
+    move, agreement = np.zeros((h, w)), np.zeros((h, w))
     for y in range(h):
         for x in range(w):
-            c = [cost[y, x] for cost in costs]
+            c = [cost[y, x] for cost in shifted]
             inner = np.array(c[1:-1])
+            centred = np.array([cost[y, x] for cost in costs[1:-1]])
             vertices = [min(max(0.5 * (c[k - 1] - c[k + 1]) / max(c[k - 1] - 2 * c[k] + c[k + 1], floor), -0.5), 0.5)
                         for k in range(1, len(c) - 1)]
             scale = temperature * (inner.mean() - inner.min()) + floor
             weights = np.exp((inner.min() - inner) / scale)
-            shift[y, x] = (weights * (offsets[1:-1] + np.array(vertices))).sum() / weights.sum()
-            ratio = (weights * inner).sum() / weights.sum() / (texture[y, x] + 3.0 / 255.0)
+            move[y, x] = (weights * (offsets[1:-1] + np.array(vertices))).sum() / weights.sum()
+            ratio = (weights * centred).sum() / weights.sum() / (texture[y, x] + 3.0 / 255.0)
             agreement[y, x] = 1.0 / (1.0 + np.exp(-(1.0 - ratio) / 0.1))
-    return disparity + shift, agreement
+    return disparity + move, agreement
 
 
 def textured_pair(h: int, w: int, shift: float, seed: int = 0):
@@ -71,6 +81,17 @@ def textured_pair(h: int, w: int, shift: float, seed: int = 0):
     return np.stack([left] * 3), np.stack([right] * 3)
 
 
+def test_shifted_minimum_is_the_least_over_the_neighbouring_windows_in_the_image():
+    a = np.random.default_rng(4).random((9, 13))
+    module = PhotometricRefinement(shift=5).double()
+    got = module.shifted_minimum(torch.from_numpy(a)[None, None])[0, 0].numpy()
+    np.testing.assert_array_equal(got, shifted_minimum_reference(a, 5))
+    x = torch.rand(1, 1, 4, 4)
+    assert PhotometricRefinement().shifted_minimum(x) is x  # shift 1: no op reaches the graph
+    with pytest.raises(ValueError, match="shift"):
+        PhotometricRefinement(shift=4)
+
+
 def test_box_mean_is_the_clamped_window_average():
     a = np.random.default_rng(0).random((9, 13))
     got = BoxMean(5)(torch.from_numpy(a)[None, None])[0, 0].numpy()
@@ -79,15 +100,16 @@ def test_box_mean_is_the_clamped_window_average():
         BoxMean(4)
 
 
-def test_refinement_matches_the_float64_definition():
+@pytest.mark.parametrize("temperature, shift", [(0.2, 1), (0.1, 3)])
+def test_refinement_matches_the_float64_definition(temperature, shift):
     rng = np.random.default_rng(1)
     left, right = rng.random((3, 20, 28)), rng.random((3, 20, 28))
     disparity = rng.uniform(0, 6, (20, 28))
-    module = PhotometricRefinement(radius=2, window=5).double()
+    module = PhotometricRefinement(radius=2, window=5, temperature=temperature, shift=shift).double()
     with torch.no_grad():
         got, agreement = module.refine_with_agreement(torch.from_numpy(left)[None], torch.from_numpy(right)[None],
                                                       torch.from_numpy(disparity)[None, None])
-    want, want_agreement = refine_reference(left, right, disparity, 2, 5, 0.2, 1e-3)
+    want, want_agreement = refine_reference(left, right, disparity, 2, 5, temperature, 1e-3, shift=shift)
     np.testing.assert_allclose(got[0, 0].numpy(), want, atol=1e-9, rtol=0)
     np.testing.assert_allclose(agreement[0, 0].numpy(), want_agreement, atol=1e-9, rtol=0)
     assert np.abs(want - disparity).max() > 0.5  # the refinement moved something
