@@ -27,7 +27,6 @@ def confidence_definition(config: RRESMConfig) -> str:
             "mean |zero-mean grey| + 3/255: near 0 where the views disagree (half-occlusions, gross errors)")
 
 
-
 class Predictions(NamedTuple):
     """The three supervised stages (paper Sec. 3.5): d_f (pred0), d_cg (pred1), d_dr (refined); [N, 1, H, W] px."""
 

@@ -101,6 +101,14 @@ def test_metadata(exported):
     assert "softmax-weighted 15x15 zero-mean grey SAD" in meta["confidence_definition"]
 
 
+def test_confidence_definition_follows_the_refinement():
+    from export.regression import HEAD_CONFIDENCE_DEFINITION
+
+    config = get_config("rresm_small")
+    assert "softmax-weighted 11x11" in confidence_definition(config.with_(refine_window=11))
+    assert confidence_definition(config.with_(refine_radius=0)) == HEAD_CONFIDENCE_DEFINITION  # no agreement then
+
+
 def test_no_dead_weights(exported):
     model, path, _, _ = exported
     size = path.stat().st_size
