@@ -1,13 +1,14 @@
 """Average the weights of checkpoints of one run (stochastic weight averaging over saved steps).
 
     python -m export.average_checkpoints OUT.pt RUN/keep/model_2200.pt RUN/keep/model_2300.pt ... \
-        [--set refine_window=15 --set refine_temperature=0.1]
+        [--set refine_window=15 --set refine_temperature=0.1 --set snap_radius=12]
 
 At a constant learning rate the checkpoints of one run scatter around a minimum, and single ones scored far apart
 on real frames (Teddy 2.34-2.76 px between steps 100 apart); their mean sits nearer its centre. Float tensors are
 averaged (BatchNorm statistics too); integer buffers (batch counters) and the metadata are the last checkpoint's.
-``--set`` changes the photometric refinement's settings in the written config: that stage has no weights and runs
-in eval mode only, so training never saw them and they can be chosen here, on the averaged weights.
+``--set`` changes the settings of the photometric refinement and the edge snap in the written config: those
+stages have no weights and run in eval mode only, so training never saw them and they can be chosen here, on the
+averaged weights.
 """
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ import torch
 from .config import RRESMConfig
 from .train import config_changes, load_checkpoint, save_atomic
 
-EVAL_ONLY_PREFIX = "refine_"
+EVAL_ONLY_PREFIXES = ("refine_", "snap_")
 
 
 def average_checkpoints(checkpoints: list[dict]) -> dict:
@@ -36,11 +37,11 @@ def average_checkpoints(checkpoints: list[dict]) -> dict:
 
 
 def with_eval_settings(checkpoint: dict, assignments: list[str]) -> dict:
-    """``checkpoint`` with ``FIELD=VALUE`` applied to its config; only the refinement's fields (no weights)."""
+    """``checkpoint`` with ``FIELD=VALUE`` applied to its config; only the fixed stages' fields (no weights)."""
     config = RRESMConfig.from_dict(checkpoint["config"])
     for item in assignments:
-        if not item.startswith(EVAL_ONLY_PREFIX):
-            raise SystemExit(f"--set {item}: only the refinement's eval-only fields ({EVAL_ONLY_PREFIX}*) change here")
+        if not item.startswith(EVAL_ONLY_PREFIXES):
+            raise SystemExit(f"--set {item}: only the fixed stages' eval-only fields (refine_*, snap_*) change here")
     changes = config_changes(assignments, config)
     return {**checkpoint, "config": {**checkpoint["config"], **changes}}
 
@@ -50,7 +51,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("out", type=Path)
     p.add_argument("checkpoints", type=Path, nargs="+", help="model.pt or latest.pt files of one run, oldest first")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="a refinement setting (refine_*) for the written config; repeatable")
+                   help="a setting of the fixed stages (refine_*, snap_*) for the written config; repeatable")
     args = p.parse_args(argv)
     averaged = with_eval_settings(average_checkpoints([load_checkpoint(c) for c in args.checkpoints]), args.set)
     averaged.pop("optimizer", None)  # Adam's moments belong to one point, not to the mean

@@ -37,6 +37,10 @@ class RRESMConfig:
     refine_window: int = 11
     refine_temperature: float = 0.2  # softmax temperature, a fraction of each pixel's cost spread
     refine_shift: int = 1  # shiftable windows: the least cost over window centres within refine_shift // 2 px
+    # Edge snap after it (export/edge_snap.py): fixed, eval mode only; radius 0 turns it off
+    snap_radius: int = 0
+    snap_step: int = 6  # spacing of the neighbour grid, px
+    snap_sigma: float = 0.1  # RGB distance (in [0, 1]) at which a neighbour's weight is exp(-1/2) of the pixel's
     # Graph contract
     pad_multiple: int = 32
 
@@ -57,7 +61,8 @@ CONFIGS: dict[str, RRESMConfig] = {
     "rresm": RRESMConfig(name="rresm"),
     # Sized for CPU training and inference on two cores: same encoder (timm keys, so pretrained weights still load),
     # narrower matching features, 8 groups, a c = 16 hourglass, regression at 1/4 resolution within the most probable
-    # +-8 px, upsampled by learned convex weights; the refinement with 15x15 shiftable windows.
+    # +-8 px, upsampled by learned convex weights; the refinement with 15x15 shiftable windows, then the edge
+    # snap to the colour-weighted mode of a 5x5 grid of neighbours 6 px apart.
     "rresm_small": RRESMConfig(
         name="rresm_small",
         feature_channels=96,
@@ -71,6 +76,7 @@ CONFIGS: dict[str, RRESMConfig] = {
         refine_window=15,
         refine_temperature=0.1,
         refine_shift=5,
+        snap_radius=12,
     ),
 }
 

@@ -37,8 +37,8 @@ from .synthetic import LOOKS, render_pair
 
 # Synthetic validation scenes come from this seed offset, disjoint from the training scenes of any small seed.
 VALIDATION_SEED_OFFSET = 1_000_003
-# The endoscopic look draws its scenes from other seeds, so a mix of both looks is a mix of scenes too.
-ENDOSCOPIC_SEED_OFFSET = 2_000_029
+# The endoscopic and sutured looks draw their scenes from other seeds, so a mix of looks is a mix of scenes too.
+LOOK_SEED_OFFSETS = {"synthetic": 0, "endoscopic": 2_000_029, "sutured": 3_000_017}
 DEFAULT_SYNTHETIC_SIZE = (256, 512)
 
 
@@ -512,11 +512,10 @@ class Transformed(Dataset):
 
 def _make_source(kind: str, argument: str, crop: tuple[int, int] | None, seed: int) -> StereoDataset:
     look_name, _, role = kind.partition("-")
-    if look_name in ("synthetic", "endoscopic") and role in ("", "val"):
+    if look_name in LOOK_SEED_OFFSETS and role in ("", "val"):
         size = crop or DEFAULT_SYNTHETIC_SIZE
-        offset = (VALIDATION_SEED_OFFSET if role == "val" else 0) + (
-            ENDOSCOPIC_SEED_OFFSET if look_name == "endoscopic" else 0)
-        look = LOOKS["endoscopic" if look_name == "endoscopic" else "textured"]
+        offset = (VALIDATION_SEED_OFFSET if role == "val" else 0) + LOOK_SEED_OFFSETS[look_name]
+        look = LOOKS["textured" if look_name == "synthetic" else look_name]
         count, at, focal = argument.partition("@")
         if not at:
             return SyntheticStereoDataset(int(count), seed + offset, *size, look=look)
@@ -531,7 +530,7 @@ def _make_source(kind: str, argument: str, crop: tuple[int, int] | None, seed: i
     }
     if kind not in factories:
         raise ValueError(f"unknown data source {kind!r}; expected synthetic, synthetic-val, endoscopic, "
-                         f"endoscopic-val, {', '.join(factories)}")
+                         f"endoscopic-val, sutured, sutured-val, {', '.join(factories)}")
     return factories[kind](argument)
 
 
@@ -542,7 +541,9 @@ def build_dataset(spec: str, crop: tuple[int, int] | None = None, seed: int = 0,
     Kinds: ``synthetic:N`` (N rendered pairs of the crop size, default 256x512; ``synthetic:N@LO-HI`` draws the
     focal length log-uniformly from LO..HI px instead of 517.5..1035, e.g. ``@130-1035`` for disparities from
     ~3 px), ``synthetic-val:N`` (the same from held-out seeds), ``endoscopic:N[@LO-HI]`` and ``endoscopic-val:N``
-    (the same in :data:`export.synthetic.ENDOSCOPIC`'s look, from other scenes), ``folder:PATH``, ``servct:PATH``, ``scared:PATH``, ``scared-video:PATH``. A part may end
+    (the same in :data:`export.synthetic.ENDOSCOPIC`'s look, from other scenes), ``sutured:N[@LO-HI]`` and
+    ``sutured-val:N`` (:data:`export.synthetic.SUTURED`: the endoscopic look with suture threads, other scenes
+    again), ``folder:PATH``, ``servct:PATH``, ``scared:PATH``, ``scared-video:PATH``. A part may end
     in ``*K`` to repeat it K times, e.g. ``servct:/data/serv-ct*20`` to weigh a small real set up against a large
     synthetic one. With ``train`` each item is augmented (random ``crop``, flips, photometric), new every epoch;
     otherwise it is only centre-cropped to ``crop`` (if given). Paths must not contain commas.

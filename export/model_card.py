@@ -47,6 +47,9 @@ CHOICES = {
                               "the least over the 5x5 window positions around each pixel, the softmax-weighted mean "
                               "of the per-offset parabola vertices (temperature 0.1 of each pixel's cost spread); "
                               "eval mode only, no weights.",
+    "edge_snap": "beyond both: after the refinement a fixed edge snap (export/edge_snap.py): each disparity moves to "
+                 "the mode of its neighbours' on a 5x5 grid 6 px apart, weighted by RGB similarity (sigma 0.1), by "
+                 "the weighted mean and three mean-shift steps (8, 4, 2 px); eval mode only.",
     "training_disparities": "beyond both: focal lengths 130-1035 px in the synthetic data (disparities from ~3 px).",
 }
 

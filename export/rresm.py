@@ -1,5 +1,5 @@
 """RRESM: the model file only wires the stages together (feature -> cost volume -> aggregation -> regression -> HFDO
--> photometric refinement)."""
+-> photometric refinement -> edge snap)."""
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -15,6 +15,7 @@ from .hfdo import HFDO
 from .photometric import PhotometricRefinement
 from .regression import HEAD_CONFIDENCE_DEFINITION, DisparityHead
 from .upsample import ConvexUpsample
+from .edge_snap import EdgeSnap
 
 
 def confidence_definition(config: RRESMConfig) -> str:
@@ -61,6 +62,7 @@ class RRESM(nn.Module):
         self.refine = (PhotometricRefinement(config.refine_radius, config.refine_window, config.refine_temperature,
                                              shift=config.refine_shift)
                        if config.refine_radius > 0 else None)
+        self.snap = EdgeSnap(config.snap_radius, config.snap_step, config.snap_sigma) if config.snap_radius > 0 else None
         if config.freeze_encoder:
             self.feature.encoder.requires_grad_(False)
 
@@ -84,10 +86,10 @@ class RRESM(nn.Module):
         context, _, cost1 = self._costs(left, right)
         centred1, offset1, confidence = self.head1.centred_with_confidence(cost1, size, context)
         disparity = self._hfdo(centred1, offset1, context)
-        if self.refine is None:
-            return disparity, confidence
-        refined, agreement = self.refine.refine_with_agreement(left, right, disparity)
-        return refined, confidence * agreement
+        if self.refine is not None:
+            disparity, agreement = self.refine.refine_with_agreement(left, right, disparity)
+            confidence = confidence * agreement
+        return self._snapped(disparity, left), confidence
 
     def _costs(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(left context [N, 96, H/4, W/4], cost0, cost1 [N, c, D, H/4, W/4])."""
@@ -100,11 +102,16 @@ class RRESM(nn.Module):
 
     def _refined(self, left: torch.Tensor, right: torch.Tensor, centred1: torch.Tensor, offset1: torch.Tensor,
                  context: torch.Tensor) -> torch.Tensor:
-        """HFDO on pred1, then (eval mode only) the photometric refinement: [N, 1, H, W] px."""
+        """HFDO on pred1, then (eval mode only) the photometric refinement and the edge snap: [N, 1, H, W] px."""
         refined = self._hfdo(centred1, offset1, context)
-        if self.training or self.refine is None:
+        if self.training:
             return refined
-        return self.refine(left, right, refined)
+        if self.refine is not None:
+            refined = self.refine(left, right, refined)
+        return self._snapped(refined, left)
+
+    def _snapped(self, disparity: torch.Tensor, left: torch.Tensor) -> torch.Tensor:
+        return disparity if self.snap is None else self.snap(disparity, left)
 
     def _hfdo(self, centred1: torch.Tensor, offset1: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         return self.hfdo(centred1, context, offset1) if self.hfdo is not None else centred1 + offset1

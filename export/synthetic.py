@@ -181,6 +181,8 @@ _ENDO_PALETTE = _srgb_to_linear([(0.88, 0.68, 0.72), (0.84, 0.45, 0.50), (0.52, 
                                  (0.95, 0.88, 0.72)])
 _ENDO_VESSEL_COLOURS = _srgb_to_linear([(0.45, 0.05, 0.08), (0.35, 0.08, 0.25)])
 _BLOOD_COLOUR = _srgb_to_linear((0.42, 0.02, 0.03))
+# Dyed and undyed suture materials: violet and undyed braided (Vicryl), blue monofilament (Prolene), black silk.
+_SUTURE_COLOURS = _srgb_to_linear([(0.36, 0.20, 0.52), (0.78, 0.72, 0.60), (0.14, 0.24, 0.55), (0.07, 0.07, 0.08)])
 
 
 @dataclass(frozen=True)
@@ -204,6 +206,9 @@ class Look:
         blur_scale: factor on the optical blur's width.
         rim, haze, blood, interlace: probabilities of a black circular field stop, a smoke veil, blood pools and
             line-doubled (de-interlaced) frames.
+        sutures: range of the number of suture threads in front of the tissue: thin structures with background
+            on both sides, which the tissue and the instruments alone hardly ever show. (0, 0) draws nothing, so
+            the looks without sutures render what they rendered before the field existed.
     """
 
     palette: np.ndarray
@@ -228,6 +233,7 @@ class Look:
     haze: float = 0.0
     blood: float = 0.0
     interlace: float = 0.0
+    sutures: tuple[int, int] = (0, 0)
 
 
 # The look the shipped models were trained on: grain and blotches everywhere, scattered glints.
@@ -238,7 +244,9 @@ TEXTURED = Look(_TISSUE_PALETTE, (0.4, 0.25, 0.15, 0.05, 0.15), (0.1, 0.3), (0.0
 ENDOSCOPIC = Look(_ENDO_PALETTE, (0.35, 0.3, 0.25, 0.1, 0.0), (0.2, 0.6), (0.05, 0.2), _ENDO_PALETTE[4], 0.2,
                   _ENDO_VESSEL_COLOURS, (8, 20), (2.0, 6.0), (40, 120), 0.08, (0.0, 0.06), (8.0, 60.0), (0.7, 1.6), (0.004, 0.015),
                   (0.2, 0.7), (0.35, 0.65), 0.5, rim=0.2, haze=0.25, blood=0.2, interlace=0.1)
-LOOKS = {"textured": TEXTURED, "endoscopic": ENDOSCOPIC}
+# The endoscopic look with suture threads crossing the view.
+SUTURED = dataclasses.replace(ENDOSCOPIC, sutures=(1, 6))
+LOOKS = {"textured": TEXTURED, "endoscopic": ENDOSCOPIC, "sutured": SUTURED}
 
 
 def _resize(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -512,18 +520,41 @@ def _shaft_hit(shaft: _Shaft, cam_x: float, u: np.ndarray, v: np.ndarray) -> tup
     return s, t, normal
 
 
+def _unit_axis(phi: float, dz: float) -> np.ndarray:
+    axis = np.array([math.cos(phi), math.sin(phi), dz])
+    return axis / np.linalg.norm(axis)
+
+
+def _visible_axis_depths(cam: _Camera, tip: np.ndarray, axis: np.ndarray, radius: float) -> np.ndarray:
+    """Depths (mm) of the points of a shaft's axis from the tip up to where it first leaves the view, counting the
+    shaft's thickness (the axis may be outside while its surface shows)."""
+    half_u, half_v = cam.cx / cam.focal, cam.cy / cam.focal
+    pts = tip + np.linspace(0.0, 6.0 * tip[2], 400)[:, None] * axis
+    z = pts[:, 2]
+    inside = ((z > 1.0) & (np.abs(pts[:, 0]) < 1.05 * half_u * z + 2.0 * radius)
+              & (np.abs(pts[:, 1]) < 1.05 * half_v * z + 2.0 * radius))
+    first_out = int(np.argmin(inside)) if not inside.all() else len(z)
+    return z[:max(first_out, 1)]
+
+
+def _point_in_view(rng: np.random.Generator, cam: _Camera, grid: _Grid, tissue: _Tissue,
+                   spread: float) -> tuple[float, float, float]:
+    """A random direction (u, v) within ``spread`` of the half field of view, and the tissue's depth there (mm)."""
+    half_u, half_v = cam.cx / cam.focal, cam.cy / cam.focal
+    ut, vt = rng.uniform(-spread, spread) * half_u, rng.uniform(-spread, spread) * half_v
+    col = int(np.clip(round(ut * cam.focal + cam.cx) - grid.x0, 0, grid.width - 1))
+    row = int(np.clip(round(vt * cam.focal + cam.cy), 0, cam.height - 1))
+    return ut, vt, 1.0 / tissue.inv_depth[row, col]
+
+
 def _make_shafts(rng: np.random.Generator, cam: _Camera, grid: _Grid, tissue: _Tissue,
                  depth_range: tuple[float, float], count: int) -> list[_Shaft]:
     """Rigid instruments entering from outside the view, tips in front of the tissue, nothing nearer than the
     near end of the depth range."""
-    half_u, half_v = cam.cx / cam.focal, cam.cy / cam.focal
     shafts = []
     for _ in range(count):
-        ut, vt = rng.uniform(-0.7, 0.7) * half_u, rng.uniform(-0.7, 0.7) * half_v
-        col = int(np.clip(round(ut * cam.focal + cam.cx) - grid.x0, 0, grid.width - 1))
-        row = int(np.clip(round(vt * cam.focal + cam.cy), 0, cam.height - 1))
+        ut, vt, tissue_z = _point_in_view(rng, cam, grid, tissue, 0.7)
         radius = rng.uniform(2.5, 5.0)
-        tissue_z = 1.0 / tissue.inv_depth[row, col]
         zt = max(depth_range[0] + radius + 2.0, tissue_z * rng.uniform(0.35, 0.85))
         tip = np.array([ut * zt, vt * zt, zt])
         phi = rng.uniform(0.0, 2.0 * math.pi)
@@ -532,15 +563,8 @@ def _make_shafts(rng: np.random.Generator, cam: _Camera, grid: _Grid, tissue: _T
         for attempt in range(8):
             if attempt == 7:
                 dz = abs(dz)  # receding from the tip: nothing of the shaft is nearer than the tip itself
-            axis = np.array([math.cos(phi), math.sin(phi), dz])
-            axis /= np.linalg.norm(axis)
-            pts = tip + np.linspace(0.0, 6.0 * zt, 400)[:, None] * axis
-            z = pts[:, 2]
-            # In view, counting the shaft's thickness (the axis may be outside while its surface shows).
-            inside = ((z > 1.0) & (np.abs(pts[:, 0]) < 1.05 * half_u * z + 2.0 * radius)
-                      & (np.abs(pts[:, 1]) < 1.05 * half_v * z + 2.0 * radius))
-            first_out = int(np.argmin(inside)) if not inside.all() else len(z)
-            visible_z = z[:max(first_out, 1)]
+            axis = _unit_axis(phi, dz)
+            visible_z = _visible_axis_depths(cam, tip, axis, radius)
             if visible_z.min() - radius >= depth_range[0]:
                 break
             dz = dz / 2.0 + 0.05
@@ -549,6 +573,25 @@ def _make_shafts(rng: np.random.Generator, cam: _Camera, grid: _Grid, tissue: _T
         shafts.append(_Shaft(tip, axis, radius, rng.uniform(6.0, 25.0), metal, plastic, rng.uniform(60.0, 300.0),
                              float(visible_z.max())))
     return shafts
+
+
+def _make_sutures(rng: np.random.Generator, cam: _Camera, grid: _Grid, tissue: _Tissue,
+                  depth_range: tuple[float, float], count: int) -> list[_Shaft]:
+    """Suture threads: dyed cylinders of 0.3-1.2 mm, straight, ending in the view and running out of it just in
+    front of the tissue, receding from their end (so nothing of them is nearer than it); where the tissue comes
+    nearer than a thread, the thread enters it. All of a thread is the plastic colour: its metal part lies behind
+    the end (negative length), out of reach."""
+    sutures = []
+    for _ in range(count):
+        ut, vt, tissue_z = _point_in_view(rng, cam, grid, tissue, 0.9)
+        radius = rng.uniform(0.15, 0.6)
+        zt = max(depth_range[0] + radius, rng.uniform(0.6, 0.97) * tissue_z)
+        tip = np.array([ut * zt, vt * zt, zt])
+        axis = _unit_axis(rng.uniform(0.0, 2.0 * math.pi), rng.uniform(0.0, 0.15))
+        colour = _SUTURE_COLOURS[_draw_index(rng, len(_SUTURE_COLOURS))] * rng.uniform(0.8, 1.2)
+        sutures.append(_Shaft(tip, axis, radius, -10.0, colour, colour, rng.uniform(20.0, 80.0),
+                              float(_visible_axis_depths(cam, tip, axis, radius).max())))
+    return sutures
 
 
 def _shaft_candidates(shaft: _Shaft, cam: _Camera, cam_x: float) -> np.ndarray:
@@ -638,6 +681,8 @@ def _make_scene(rng: np.random.Generator, cam: _Camera, depth_range: tuple[float
                                     over=tissues[0]))
     count = int(rng.integers(0, max_instruments + 1)) if max_instruments > 0 else 0
     shafts = _make_shafts(rng, cam, grid, tissues[0], depth_range, count)
+    if look.sutures[1] > 0:
+        shafts += _make_sutures(rng, cam, grid, tissues[0], depth_range, int(rng.integers(*look.sutures, endpoint=True)))
     columns = np.ascontiguousarray(np.broadcast_to(grid.columns()[None, :], grid.shape))
     index = np.ascontiguousarray(np.broadcast_to(np.arange(grid.width, dtype=np.float64)[None, :], grid.shape))
     return _Scene(cam, grid, light, tissues, shafts, columns, _RowLookup(index))

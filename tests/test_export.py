@@ -111,10 +111,14 @@ def test_confidence_definition_follows_the_refinement():
 
 def test_no_dead_weights(exported):
     model, path, _, _ = exported
-    size = path.stat().st_size
-    assert abs(size / (4 * deployed_parameter_count(model)) - 1) < 0.02
-    names = [i.name for i in onnx.load(str(path)).graph.initializer]
-    assert not any("head0" in n for n in names)
+    graph = onnx.load(str(path)).graph
+    weights = 4 * deployed_parameter_count(model)
+    # The initializers are the deployed parameters and a few fixed buffers (Haar filters, rows of ones); the rest of
+    # the file is the graph itself, whose thousands of nodes (slice bounds, shapes) take about 2 %.
+    stored = sum(onnx.numpy_helper.to_array(t).nbytes for t in graph.initializer)
+    assert abs(stored / weights - 1) < 0.015
+    assert path.stat().st_size / weights - 1 < 0.03
+    assert not any("head0" in i.name for i in graph.initializer)
 
 
 def test_checker_rejects_control_flow():

@@ -154,6 +154,38 @@ def test_shaft_hits_lie_on_the_surface_and_rays_before_them_miss():
         assert (distance_to_shaft(miss_points) > shaft.radius - 1e-9).all()
 
 
+def test_sutures_are_thin_threads_in_front_of_the_endoscopic_scene():
+    """A sutured scene is the endoscopic scene of the same seed with threads added: nothing recedes, and what came
+    nearer is thin. With one thread a scene (several may lie side by side), its half-width is at most its radius
+    (0.6 mm) seen at its depth, f r / Z px; the distance transform of the changed pixels measures it."""
+    focal, changed_any = 517.5, 0
+    one_thread = dataclasses.replace(synthetic.SUTURED, sutures=(1, 1))
+    for seed in SEEDS:
+        endo = render_pair(seed, *SIZE, focal_px=focal, clean=True, look=synthetic.ENDOSCOPIC)
+        sutured = render_pair(seed, *SIZE, focal_px=focal, clean=True, look=one_thread)
+        assert (sutured.depth_left <= endo.depth_left * (1 + 1e-9)).all()
+        nearer = sutured.depth_left < endo.depth_left * (1 - 1e-6)
+        changed_any += bool(nearer.any())
+        if nearer.any():
+            half_width = cv2.distanceTransform(np.pad(nearer, 1).astype(np.uint8), cv2.DIST_L2, 5)[1:-1, 1:-1]
+            assert half_width.max() <= focal * 0.6 / sutured.depth_left[nearer].min() + 1.0
+    assert changed_any >= len(SEEDS) // 2
+
+
+@pytest.mark.parametrize("look, mean, pixels, colour", [
+    ("endoscopic", 90.282532, (86.07465, 94.60234, 62.10842), (106, 105, 109)),
+    ("textured", 64.947754, (67.44099, 58.26625, 62.10842), (181, 86, 82)),
+])
+def test_looks_without_sutures_render_the_scenes_they_did_before_sutures(look, mean, pixels, colour):
+    # Read off seed 3 before the field existed: the shipped models' data and eval/synth_val, eval/endo_val. A shift
+    # of the random stream would move these by pixels, not by rounding.
+    p = render_pair(3, *SIZE, focal_px=517.5, look=synthetic.LOOKS[look])
+    d = p.disparity_left
+    np.testing.assert_allclose(d.mean(), mean, rtol=1e-5)
+    np.testing.assert_allclose([d[10, 10], d[50, 64], d[90, 120]], pixels, rtol=1e-5)
+    assert np.abs(p.left[50, 64].astype(int) - colour).max() <= 2
+
+
 def test_row_lookup_matches_per_row_numpy():
     rng = np.random.default_rng(3)
     knots = np.cumsum(rng.uniform(0.1, 2.0, (5, 40)), axis=1)

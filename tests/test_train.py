@@ -160,15 +160,16 @@ def test_averaged_checkpoint_is_the_elementwise_mean(tmp_path):
     assert written["config"] == config
 
 
-def test_averaging_sets_only_the_refinements_eval_settings(tmp_path):
+def test_averaging_sets_only_the_fixed_stages_eval_settings(tmp_path):
     from export.average_checkpoints import main as average_main
 
-    old = {k: v for k, v in get_config("rresm_small").to_dict().items() if k != "refine_temperature"}  # older runs
+    old = {k: v for k, v in get_config("rresm_small").to_dict().items()
+           if k not in ("refine_temperature", "snap_radius")}  # older runs
     torch.save({"config": old, "step": 1, "state_dict": {"w": torch.tensor([1.0])}}, tmp_path / "a.pt")
     average_main([str(tmp_path / "m.pt"), str(tmp_path / "a.pt"), "--set", "refine_window=15",
-                  "--set", "refine_temperature=0.1"])
+                  "--set", "refine_temperature=0.1", "--set", "snap_radius=12"])
     written = load_checkpoint(tmp_path / "m.pt")["config"]
-    assert written == {**old, "refine_window": 15, "refine_temperature": 0.1}
+    assert written == {**old, "refine_window": 15, "refine_temperature": 0.1, "snap_radius": 12}
     assert isinstance(written["refine_window"], int)
     with pytest.raises(SystemExit, match="refine_"):
         average_main([str(tmp_path / "n.pt"), str(tmp_path / "a.pt"), "--set", "groups=4"])
