@@ -6,9 +6,9 @@ the disparities on a grid of offsets around each pixel by how close each neighbo
 and moves the pixel to the mode of that weighted distribution: a few mean-shift steps with a shrinking disparity
 kernel, from the weighted mean. Like a colour-weighted median (Ma et al., "Constant time weighted median filtering
 for stereo matching and beyond", ICCV 2013), the mode picks one side of an edge instead of blending the two; unlike
-a median it needs no sort (onnxruntime's TopK over the candidates took 60 % of a median's time) and it is smooth in
-its inputs, so two runtimes that differ by rounding give answers that differ by about as much. No weights: pads,
-slices, exponentials and reductions, so the graph stays plain ONNX. Eval mode only.
+a median it needs no sort (onnxruntime's TopK made a median several times slower, docs/accuracy.md) and it is
+smooth in its inputs, so two runtimes that differ by rounding give answers that differ by about as much. No weights:
+pads, slices, exponentials and MatMuls, so the graph stays plain ONNX. Eval mode only.
 """
 from __future__ import annotations
 
