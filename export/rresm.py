@@ -10,12 +10,12 @@ from torch import nn
 from .aggregation import CostAggregation
 from .config import RRESMConfig
 from .cost_volume import build_gwc_volume
+from .edge_snap import EdgeSnap
 from .feature import FeatureNet
 from .hfdo import HFDO
 from .photometric import PhotometricRefinement
 from .regression import HEAD_CONFIDENCE_DEFINITION, DisparityHead
 from .upsample import ConvexUpsample
-from .edge_snap import EdgeSnap
 
 
 def confidence_definition(config: RRESMConfig) -> str:
@@ -62,7 +62,8 @@ class RRESM(nn.Module):
         self.refine = (PhotometricRefinement(config.refine_radius, config.refine_window, config.refine_temperature,
                                              shift=config.refine_shift)
                        if config.refine_radius > 0 else None)
-        self.snap = EdgeSnap(config.snap_radius, config.snap_step, config.snap_sigma) if config.snap_radius > 0 else None
+        self.snap = (EdgeSnap(config.snap_radius, config.snap_step, config.snap_sigma)
+                     if config.snap_radius > 0 else None)
         if config.freeze_encoder:
             self.feature.encoder.requires_grad_(False)
 

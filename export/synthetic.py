@@ -682,7 +682,8 @@ def _make_scene(rng: np.random.Generator, cam: _Camera, depth_range: tuple[float
     count = int(rng.integers(0, max_instruments + 1)) if max_instruments > 0 else 0
     shafts = _make_shafts(rng, cam, grid, tissues[0], depth_range, count)
     if look.sutures[1] > 0:
-        shafts += _make_sutures(rng, cam, grid, tissues[0], depth_range, int(rng.integers(*look.sutures, endpoint=True)))
+        count = int(rng.integers(*look.sutures, endpoint=True))
+        shafts += _make_sutures(rng, cam, grid, tissues[0], depth_range, count)
     columns = np.ascontiguousarray(np.broadcast_to(grid.columns()[None, :], grid.shape))
     index = np.ascontiguousarray(np.broadcast_to(np.arange(grid.width, dtype=np.float64)[None, :], grid.shape))
     return _Scene(cam, grid, light, tissues, shafts, columns, _RowLookup(index))
