@@ -258,8 +258,13 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
               help="Images whose shorter side (px) is smaller are enlarged to it for the network (at most 4x, before "
                    "--scale): it is more exact on larger disparities. 0 turns it off.  [default: the model's "
                    "metadata min_network_side, 512 for the shipped model]")
+@click.option("--target-disparity", type=click.FloatRange(min=0, min_open=True), default=None, metavar="PX",
+              help="Where the network's disparities (99th percentile) fall below PX, run the pair again enlarged "
+                   "(at most 1.5x) so that they reach it: slower, more exact on small disparities (70 was "
+                   "measured, docs/accuracy.md).  [default: off]")
 def main(left, right, calib, output, model, provider, alpha, scale, focal_px, baseline_mm, doffs_px, as_json,
-         save_rectified, ply, no_alignment_check, stacked, max_pixels, min_confidence, min_network_side) -> None:
+         save_rectified, ply, no_alignment_check, stacked, max_pixels, min_confidence, min_network_side,
+         target_disparity) -> None:
     """Depth in millimetres from a stereo endoscope pair: LEFT RIGHT images, folders of images, or videos.
 
     Folders pair by file name: the same names on both sides, or names that differ only by a left/right word
@@ -285,7 +290,7 @@ def main(left, right, calib, output, model, provider, alpha, scale, focal_px, ba
         focal_px=focal_px, baseline_mm=baseline_mm, doffs_px=doffs_px, alignment_check=not no_alignment_check,
         max_pixels=max_pixels,
         min_confidence=DEFAULT_MIN_CONFIDENCE if min_confidence is None else min_confidence,
-        min_network_side=min_network_side,
+        min_network_side=min_network_side, target_disparity=target_disparity,
     )
     report = []
     progress = tqdm(pairs, total=total, unit="pair", file=sys.stderr, disable=as_json or total == 1)

@@ -27,7 +27,8 @@ from .depth import depth_and_valid, image_evidence, points_from_disparity, q_mat
 from .errors import CalibrationError, ImageError, InferenceError
 from .formats import PNG_SCALE
 from .images import DEFAULT_MAX_PIXELS, check_color_order, check_max_pixels, convert_color_order, load_pair
-from .padding import Padding, network_size, pad_to_multiple, padding_for, resize_disparity, resize_image, unpad
+from .padding import (disparity_enlargement, network_size, pad_to_multiple, padding_for, resize_disparity,
+                      resize_image, unpad)
 from .rectification import MAX_CACHED_RECTIFIERS, StereoRectifier
 from .session import default_model_path, int_metadata, open_session
 
@@ -61,10 +62,10 @@ DEFAULT_MIN_CONFIDENCE = 0.8
 
 @contextmanager
 def _timed(timings: dict[str, float], stage: str) -> Iterator[None]:
-    """Writes the block's wall time (ms) to ``timings[stage]``."""
+    """Adds the block's wall time (ms) to ``timings[stage]`` (a second network pass adds to the first's)."""
     start = time.perf_counter()
     yield
-    timings[stage] = (time.perf_counter() - start) * 1e3
+    timings[stage] = timings.get(stage, 0.0) + (time.perf_counter() - start) * 1e3
 
 
 def _frozen(a: np.ndarray | None) -> np.ndarray | None:
@@ -153,6 +154,12 @@ class DepthEstimator:
     input images whose shorter side is smaller are enlarged to it (at most 4x, before ``scale``) for the network,
     and its disparity is brought back down, because the network is more exact on larger disparities than a small
     camera gives it; ``result.network_size`` says what it ran at.
+
+    ``target_disparity`` (px; None, the default: off): where the 99th percentile of the network's disparities is
+    below it, the pair runs a second time enlarged so that it reaches it (at most 1.5x, and 1920 x 1080 network
+    pixels; ``padding.disparity_enlargement``), and that pass is the result. It trades time (1 + up to 2.25 passes)
+    for accuracy on pairs with small disparities (70 kept or improved every frame in docs/accuracy.md).
+    ``result.network_size`` says which size ran, and an INFO log line says when a second pass did.
     """
 
     def __init__(
@@ -177,6 +184,7 @@ class DepthEstimator:
         max_pixels: int = DEFAULT_MAX_PIXELS,
         min_confidence: float = DEFAULT_MIN_CONFIDENCE,
         min_network_side: int | None = None,
+        target_disparity: float | None = None,
     ) -> None:
         if min_network_side is not None and (isinstance(min_network_side, bool) or min_network_side < 0
                                              or not isinstance(min_network_side, (int, np.integer))):
@@ -184,6 +192,10 @@ class DepthEstimator:
         if not (0.0 <= min_confidence <= 1.0):  # also refuses NaN
             raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence}")
         self.min_confidence = float(min_confidence)
+        if target_disparity is not None and not (isinstance(target_disparity, (int, float, np.number))
+                                                 and not isinstance(target_disparity, bool) and target_disparity > 0):
+            raise ValueError(f"target_disparity must be a positive number of pixels or None, got {target_disparity!r}")
+        self.target_disparity = None if target_disparity is None else float(target_disparity)
         self.max_pixels = check_max_pixels(max_pixels)  # per view; see rresm_infer.images
         self.alignment_check = bool(alignment_check)
         self.color_order = check_color_order(color_order)
@@ -285,13 +297,11 @@ class DepthEstimator:
             with _timed(timings, "alignment"):
                 alignment = check_alignment(left_r, right_r, content, rectifier=rect)
             warnings += alignment.warnings()
-        with _timed(timings, "preprocess"):
-            batch_l, pad = pad_to_multiple(self._to_network(left_r, net_size), self.session.pad_multiple)
-            batch_r, _ = pad_to_multiple(self._to_network(right_r, net_size), self.session.pad_multiple)
-        with _timed(timings, "inference"):
-            raw = _run_network(self.session, batch_l, batch_r)
+        raw = self._run_at(left_r, right_r, net_size, timings)
+        if self.target_disparity is not None:
+            raw, net_size = self._second_pass(left_r, right_r, raw, net_size, timings)
         with _timed(timings, "depth"):
-            disparity, confidence = self._input_resolution(raw, pad, (w, h))
+            disparity, confidence = self._input_resolution(raw, (w, h))
             # max_disparity is in network pixels; at input resolution it grows with the same width ratio.
             max_disp = self.session.max_disparity * (w / net_size[0])
             valid = valid_disparity(disparity, max_disp, content)
@@ -348,15 +358,42 @@ class DepthEstimator:
         rect = self.rectifier((w, h))
         return (rect, *rect.rectify(left, right))
 
-    def _input_resolution(self, raw: tuple[np.ndarray, np.ndarray | None], pad: Padding,
-                          size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray | None]:
-        """The network's (disparity, confidence or None) unpadded, checked finite (the padded border is not ours to
-        judge) and resized to the input's (width, height)."""
-        raw_disparity, raw_confidence = raw
-        disparity = resize_disparity(self._finite(unpad(raw_disparity, pad)[0, 0], "disparities"), size)
+    def _run_at(self, left: np.ndarray, right: np.ndarray, net_size: tuple[int, int],
+                timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray | None]:
+        """The network's (disparity, confidence or None) for the rectified pair resized to ``net_size``, unpadded
+        and checked finite (the padded border is not ours to judge): H x W maps at network resolution."""
+        with _timed(timings, "preprocess"):
+            batch_l, pad = pad_to_multiple(self._to_network(left, net_size), self.session.pad_multiple)
+            batch_r, _ = pad_to_multiple(self._to_network(right, net_size), self.session.pad_multiple)
+        with _timed(timings, "inference"):
+            raw_disparity, raw_confidence = _run_network(self.session, batch_l, batch_r)
+        disparity = self._finite(unpad(raw_disparity, pad)[0, 0], "disparities")
         if raw_confidence is None:
             return disparity, None
-        return disparity, resize_confidence(self._finite(unpad(raw_confidence, pad)[0, 0], "confidences"), size)
+        return disparity, self._finite(unpad(raw_confidence, pad)[0, 0], "confidences")
+
+    def _second_pass(self, left: np.ndarray, right: np.ndarray, raw: tuple[np.ndarray, np.ndarray | None],
+                     net_size: tuple[int, int], timings: dict[str, float],
+                     ) -> tuple[tuple[np.ndarray, np.ndarray | None], tuple[int, int]]:
+        """``raw`` and ``net_size`` again where the first pass's disparities reach ``target_disparity``; else the
+        pair run again at the enlarged size (:func:`rresm_infer.padding.disparity_enlargement`) and that size."""
+        factor = disparity_enlargement(raw[0], self.target_disparity, net_size)  # type: ignore[arg-type]
+        if factor == 1.0:
+            return raw, net_size
+        size = (max(1, int(round(net_size[0] * factor))), max(1, int(round(net_size[1] * factor))))
+        log.info("disparities below target_disparity %g px at %dx%d: ran again at %dx%d (%.2fx)",
+                 self.target_disparity, *net_size, *size, factor)
+        return self._run_at(left, right, size, timings), size
+
+    @staticmethod
+    def _input_resolution(raw: tuple[np.ndarray, np.ndarray | None],
+                          size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray | None]:
+        """The network's (disparity, confidence or None) resized to the input's (width, height)."""
+        raw_disparity, raw_confidence = raw
+        disparity = resize_disparity(raw_disparity, size)
+        if raw_confidence is None:
+            return disparity, None
+        return disparity, resize_confidence(raw_confidence, size)
 
     def network_size(self, width: int, height: int) -> tuple[int, int]:
         """(width, height) the network runs at for input images of ``width`` x ``height``."""

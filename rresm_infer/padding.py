@@ -1,4 +1,5 @@
-"""Sizing images for the network: pad to the graph's multiple, and optional downscaling. Pure functions.
+"""Sizing images for the network: pad to the graph's multiple, downscaling, enlarging small inputs and small
+disparities. Pure functions.
 
 Padding goes at the bottom and the right only, and replicates the edge pixels. Keeping the top-left corner fixed
 means pixel (x, y) of the padded input is pixel (x, y) of the original, so disparities need no shift; replicating
@@ -60,6 +61,33 @@ def network_size(width: int, height: int, scale: float, min_side: int = 0) -> tu
     if min_side > 0 and min(width, height) < min_side:
         factor = min(min_side / min(width, height), MAX_UPSCALE)
     return max(1, int(round(width * factor * scale))), max(1, int(round(height * factor * scale)))
+
+
+# A second pass enlarges the network's input by at most this much more (what docs/accuracy.md measured, up to 1.5x),
+# and to at most this many pixels: the graph needs about 1 KB of memory a pixel.
+MAX_DISPARITY_ENLARGEMENT = 1.5
+MAX_ENLARGED_PIXELS = 1920 * 1080
+# The share of a first pass's disparities that a second pass brings up to its target: its upper tail, so that one
+# near object does not hide a far scene's small disparities, nor a few outliers push the scene past max_disparity.
+TARGET_QUANTILE = 99.0
+
+
+def disparity_enlargement(disparity: np.ndarray, target_px: float, size: tuple[int, int],
+                          max_factor: float = MAX_DISPARITY_ENLARGEMENT,
+                          max_pixels: int = MAX_ENLARGED_PIXELS) -> float:
+    """How much larger (>= 1) the network should run than ``size`` (width, height), given the ``disparity`` it
+    found there (network px), for the 99th percentile of that disparity to reach ``target_px``: the model is less
+    exact on small disparities, and enlarging the pair scales them up. At most ``max_factor``, and only up to
+    ``max_pixels`` network pixels; 1.0 where the disparities are already large enough or none is finite."""
+    if not (target_px > 0 and max_factor >= 1):
+        raise ValueError(f"target_px must be > 0 and max_factor >= 1, got {target_px}, {max_factor}")
+    finite = disparity[np.isfinite(disparity)]
+    if finite.size == 0:
+        return 1.0
+    top = float(np.percentile(finite, TARGET_QUANTILE))
+    wanted = target_px / top if top > 0 else max_factor
+    room = float(np.sqrt(max_pixels / (size[0] * size[1])))
+    return max(1.0, min(wanted, max_factor, room))
 
 
 def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:

@@ -406,6 +406,7 @@ def test_unexpected_exception_is_one_internal_error_line(ctx, tmp_path, monkeypa
 
 def test_bad_option_values_are_usage_errors(ctx, tmp_path):
     out = tmp_path / "out"
-    for extra in (["--scale", "0"], ["--scale", "abc"], ["--provider", "gpu"], ["--focal-px", "100"]):
+    for extra in (["--scale", "0"], ["--scale", "abc"], ["--provider", "gpu"], ["--focal-px", "100"],
+                  ["--target-disparity", "0"], ["--target-disparity", "-70"]):
         line = assert_cli_failed_cleanly(run_cli(ctx, out, *extra), out)
         assert line.startswith("rresm-infer: error: ")

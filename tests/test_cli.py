@@ -66,6 +66,20 @@ def test_single_pair_json(tmp_path, constant_model, calib_file):
     assert res.stderr == ""  # no progress bar with --json
 
 
+def test_target_disparity_reaches_the_estimator(tmp_path, constant_model):
+    """The constant model's 10 px on the 64 x 48 pair, with a target of 13 px: a second pass at 83 x 62."""
+    left, right = write_pair(tmp_path / "in", "a", 0)
+    res = run_cli([left, right, "--model", constant_model, "-o", tmp_path / "out", "--json",
+                   "--target-disparity", "13"])
+    assert res.exit_code == 0, res.output
+    (pair,) = json.loads(res.stdout)["pairs"]
+    assert pair["network_size"] == [83, 62]
+    disparity = cv2.imread(str(tmp_path / "out" / "a_l_disparity.png"), cv2.IMREAD_UNCHANGED) / 256.0
+    known = disparity > 0  # 0: not valid (the columns x < d among them)
+    assert known.mean() > 0.8
+    np.testing.assert_allclose(disparity[known], 10.0 * 64 / 83, atol=1 / 512)
+
+
 def test_folders_paired_by_sorted_name(tmp_path, red_model):
     for i, stem in enumerate(["b", "a", "c"]):
         l, r = write_pair(tmp_path / "tmp", stem, i)

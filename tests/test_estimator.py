@@ -314,6 +314,26 @@ def test_small_images_are_enlarged_to_the_models_min_network_side(tmp_path):
     np.testing.assert_allclose(off.disparity, 10.0)
 
 
+def test_small_disparities_run_again_enlarged_to_the_target(constant_model, caplog):
+    """The constant model answers 10 px at any size. A target of 13 px runs the 64 x 48 pair again at 1.3x
+    (83 x 62, padded to the graph's multiple and cropped back), whose 10 px come back as 10 * 64 / 83."""
+    est = DepthEstimator(constant_model, focal_px=500.0, baseline_mm=4.0, target_disparity=13)
+    with caplog.at_level("INFO", logger="rresm_infer"):
+        r = est.predict(image(0), image(1))
+    assert r.network_size == (83, 62) and r.disparity.shape == (48, 64)
+    np.testing.assert_allclose(r.disparity, 10.0 * 64 / 83, rtol=1e-6)
+    np.testing.assert_allclose(r.depth[:, 20:], 500.0 * 4.0 / (10.0 * 64 / 83), rtol=1e-5)
+    assert "ran again at 83x62 (1.30x)" in caplog.text
+    # At most 1.5x, and no second pass where the disparities already reach the target.
+    assert DepthEstimator(constant_model, target_disparity=100.0).predict(image(0), image(1)).network_size == (96, 72)
+    plain = DepthEstimator(constant_model, target_disparity=8.0).predict(image(0), image(1))
+    assert plain.network_size == (64, 48)
+    np.testing.assert_array_equal(plain.disparity, 10.0)
+    for bad in (0, -3.0, True, "70", float("nan")):
+        with pytest.raises(ValueError, match="target_disparity"):
+            DepthEstimator(constant_model, target_disparity=bad)
+
+
 def test_models_without_the_key_are_not_enlarged_and_bad_values_are_refused(constant_model, tmp_path):
     assert DepthEstimator(constant_model).min_network_side == 0
     with pytest.raises(ValueError):

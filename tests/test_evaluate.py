@@ -209,6 +209,19 @@ def test_cli_end_to_end_on_a_plain_layout(tmp_path, constant_model):
     assert "sgbm_raw" in result.output
 
 
+def test_cli_target_disparity_reaches_the_model(tmp_path, constant_model):
+    """The toy model's 10 px are the pairs' truth at 160 x 48; with a target of 13 px it runs again at 1.3x
+    (208 x 62), where its 10 network px come back as 10 * 160 / 208: the EPE is exactly the difference."""
+    data = write_plain_layout(tmp_path / "data", 1)
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, [str(data), "--model", str(constant_model), "--out", str(out),
+                                       "--provider", "cpu", "--target-disparity", "13"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["target_disparity"] == 13.0
+    assert summary["methods"]["model"]["epe"] == pytest.approx(10.0 - 10.0 * 160 / 208, abs=1e-4)
+
+
 def test_cli_missing_model_is_one_line_and_exit_2(tmp_path):
     data = write_plain_layout(tmp_path / "data", 1)
     result = CliRunner().invoke(main, [str(data), "--model", str(tmp_path / "missing.onnx")])

@@ -4,7 +4,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rresm_infer.padding import (
-    Padding, network_size, pad_to_multiple, padding_for, resize_disparity, resize_image, scaled_size, unpad,
+    Padding, disparity_enlargement, network_size, pad_to_multiple, padding_for, resize_disparity, resize_image,
+    scaled_size, unpad,
 )
 
 
@@ -76,3 +77,32 @@ def test_enlarged_image_is_cubic_and_its_disparity_comes_back_by_area():
     d = np.tile(np.array([10, 10, 10, 20], np.float32), (8, 2))  # 8 x 8, a 4-column period
     small = resize_disparity(d, (2, 2))
     np.testing.assert_allclose(small, 12.5 * 2 / 8)  # the mean of each 4 x 4 block, times the width ratio
+
+
+def test_disparity_enlargement_brings_the_99th_percentile_to_the_target():
+    # 0.00 .. 99.99 px: the 99th percentile by linear interpolation between order statistics 9899 and 9900 (of
+    # 0 .. 9999, position 0.99 * 9999 = 9899.01) is 98.9901 px.
+    disparity = (np.arange(10000, dtype=np.float64) / 100.0).reshape(100, 100)
+    disparity = np.random.default_rng(0).permutation(disparity.ravel()).reshape(100, 100)  # order does not matter
+    q99 = 9899 / 100 + 0.01 * (9900 - 9899) / 100
+    assert disparity_enlargement(disparity, 120.0, (640, 512)) == pytest.approx(120.0 / q99, rel=1e-12)
+    assert disparity_enlargement(disparity, 300.0, (640, 512)) == 1.5  # at most MAX_DISPARITY_ENLARGEMENT
+    assert disparity_enlargement(disparity, 300.0, (640, 512), max_factor=2.0) == 2.0
+    assert disparity_enlargement(disparity, 50.0, (640, 512)) == 1.0  # already large enough: never smaller
+    # The pixel budget: 2000 x 1000 may grow to 1920 x 1080 pixels, sqrt(2073600 / 2000000) = 1.01823.
+    assert disparity_enlargement(disparity, 300.0, (2000, 1000)) == pytest.approx((2073600 / 2e6) ** 0.5)
+    assert disparity_enlargement(disparity, 300.0, (4000, 2000)) == 1.0
+
+
+def test_disparity_enlargement_ignores_non_finite_values_and_refuses_bad_targets():
+    d = np.full((10, 10), np.nan, np.float32)
+    assert disparity_enlargement(d, 70.0, (640, 512)) == 1.0  # nothing to go by
+    d[:, :5] = 35.0  # the finite half alone counts: 70 / 35 = 2, capped at 1.5
+    assert disparity_enlargement(d, 70.0, (640, 512)) == 1.5
+    assert disparity_enlargement(d, 42.0, (640, 512)) == pytest.approx(1.2)
+    assert disparity_enlargement(np.zeros((4, 4)), 70.0, (640, 512)) == 1.5  # zero disparity: as far as allowed
+    for target in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="target_px"):
+            disparity_enlargement(d, target, (640, 512))
+    with pytest.raises(ValueError, match="max_factor"):
+        disparity_enlargement(d, 70.0, (640, 512), max_factor=0.5)

@@ -354,12 +354,14 @@ def sgbm_predictors(config: SGBMConfig = SGBMConfig()) -> dict[str, Predictor]:
     }
 
 
-def model_predictor(model: Path, providers: str = "auto", min_network_side: int | None = None) -> Predictor:
+def model_predictor(model: Path, providers: str = "auto", min_network_side: int | None = None,
+                    target_disparity: float | None = None) -> Predictor:
     """The RRESM model through the runtime's estimator, on already rectified pairs (no calibration): its disparity
     and, where the graph has one, its confidence."""
     from ..estimator import DepthEstimator  # imported here: SGBM-only use needs no onnxruntime session stack
 
-    estimator = DepthEstimator(model=model, calibration=None, providers=providers, min_network_side=min_network_side)
+    estimator = DepthEstimator(model=model, calibration=None, providers=providers, min_network_side=min_network_side,
+                               target_disparity=target_disparity)
 
     def predict(left: np.ndarray, right: np.ndarray) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         result = estimator.predict(left, right)
@@ -584,6 +586,7 @@ def depth_predictors(estimator: DepthEstimator, sgbm: SGBMConfig = SGBMConfig())
 
 def keyframe_predictors(
     model: Path, providers: str = "auto", alpha: float = -1.0, sgbm: SGBMConfig = SGBMConfig(),
+    target_disparity: float | None = None,
 ) -> Callable[[Path], Mapping[str, DepthPredictor]]:
     """calibration file -> :func:`depth_predictors` of an estimator with that calibration.
 
@@ -598,7 +601,8 @@ def keyframe_predictors(
         nonlocal last
         content = calibration.read_bytes()
         if last is None or last[0] != content:
-            estimator = DepthEstimator(model=model, calibration=calibration, providers=providers, alpha=alpha)
+            estimator = DepthEstimator(model=model, calibration=calibration, providers=providers, alpha=alpha,
+                                       target_disparity=target_disparity)
             last = (content, depth_predictors(estimator, sgbm))
         return last[1]
 
@@ -767,6 +771,9 @@ class _EvalCommand(OneLineErrors):
 @click.option("--min-network-side", type=click.IntRange(min=0), default=None,
               help="As rresm-infer's: enlarge smaller images to this shorter side for the network (0: off; default: "
                    "the model's metadata).")
+@click.option("--target-disparity", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="As rresm-infer's, for every kind of DATA: a second pass, enlarged, where the model's "
+                   "disparities (99th percentile, px) fall below this (default: off).")
 @click.option("--depth-png-scale", type=click.Choice(["auto", "256", "128"]), default="auto", show_default=True,
               help="SCARED GT depth PNGs hold mm x this. auto: 128 for a sequence's depthmap/ frames (what the "
                    "toolkit's sequence extraction writes), 256 for a keyframe's left_depth_map.png (the toolkit "
@@ -781,8 +788,8 @@ class _EvalCommand(OneLineErrors):
 # The option's first spelling; kept so that old scripts run, hidden so that one name is documented.
 @click.option("--providers", "providers_alias", type=click.Choice(PROVIDERS), default=None, hidden=True)
 def main(data: tuple[Path, ...], model: Path | None, max_disparity: float, limit: int | None, out: Path, alpha: float,
-         provider: str, scales: tuple[float, ...], min_network_side: int | None, depth_png_scale: str,
-         protocol: str, frame_step: int, providers_alias: str | None) -> None:
+         provider: str, scales: tuple[float, ...], min_network_side: int | None, target_disparity: float | None,
+         depth_png_scale: str, protocol: str, frame_step: int, providers_alias: str | None) -> None:
     """Evaluate the RRESM model and StereoSGBM (holes filled, and raw) on DATA, in the same run.
 
     DATA (one or more folders; several: disparity sets only): rectified pairs with GT disparity (left/ right/
@@ -813,29 +820,32 @@ def main(data: tuple[Path, ...], model: Path | None, max_disparity: float, limit
         label = PROTOCOL_SEQUENCE + (f", 1 frame in {frame_step}" if frame_step > 1 else "")
         with tqdm(total=sum(len(s.frames[::frame_step]) for s in sequences), desc="frames", unit="frame",
                   disable=None) as bar:
-            frame_rows = evaluate_sequences(sequences, keyframe_predictors(model, provider, alpha, sgbm_config),
-                                            png_scales, frame_step, bar.update)
+            predictors_for = keyframe_predictors(model, provider, alpha, sgbm_config, target_disparity)
+            frame_rows = evaluate_sequences(sequences, predictors_for, png_scales, frame_step, bar.update)
         rows, summary = summarize_sequences(frame_rows)
         columns = SEQUENCE_COLUMNS
         settings: dict[str, object] = {"kind": "scared", "protocol": label, "alpha": alpha,
-                                       "depth_png_scale": png_scales, "frame_step": frame_step}
+                                       "depth_png_scale": png_scales, "frame_step": frame_step,
+                                       "target_disparity": target_disparity}
     elif keyframes:
         label = PROTOCOL_KEYFRAME
         samples = (load_keyframe(k, png_scales["keyframe"])
                    for k in tqdm(keyframes, desc="keyframes", unit="keyframe", disable=None))
-        rows = evaluate_keyframes(samples, keyframe_predictors(model, provider, alpha, sgbm_config))
+        rows = evaluate_keyframes(samples, keyframe_predictors(model, provider, alpha, sgbm_config, target_disparity))
         summary, columns = summarize_keyframes(rows), DEPTH_COLUMNS
-        settings = {"kind": "scared", "protocol": label, "alpha": alpha, "depth_png_scale": png_scales["keyframe"]}
+        settings = {"kind": "scared", "protocol": label, "alpha": alpha, "depth_png_scale": png_scales["keyframe"],
+                    "target_disparity": target_disparity}
     else:
         pairs = [p for folder in data for p in select_pairs(folder)][:limit]
-        predictors = {"model": model_predictor(model, provider, min_network_side), **sgbm_predictors(sgbm_config)}
+        predictors = {"model": model_predictor(model, provider, min_network_side, target_disparity),
+                      **sgbm_predictors(sgbm_config)}
         samples_d = (load_sample(p) for p in tqdm(pairs, desc="pairs", unit="pair", disable=None))
         rows = evaluate_pairs(samples_d, predictors, max_disparity, scales)
         summary, columns = summarize(rows), DISPARITY_COLUMNS
         # inf (KITTI's and Middlebury's protocol) is written as "none": JSON has no inf, and null would read as unset
         cut_off = max_disparity if math.isfinite(max_disparity) else "none"
         settings = {"kind": "disparity", "max_disparity": cut_off, "scales": list(scales),
-                    "min_network_side": min_network_side}
+                    "min_network_side": min_network_side, "target_disparity": target_disparity}
     write_results(out, rows, {"data": [str(d) for d in data], "model": str(model), **settings, "sgbm": asdict(sgbm_config),
                               "methods": summary}, frame_rows)
     click.echo(format_table(summary, columns))
