@@ -27,8 +27,8 @@ from .depth import depth_and_valid, image_evidence, points_from_disparity, q_mat
 from .errors import CalibrationError, ImageError, InferenceError
 from .formats import PNG_SCALE
 from .images import DEFAULT_MAX_PIXELS, check_color_order, check_max_pixels, convert_color_order, load_pair
-from .padding import (disparity_enlargement, network_size, pad_to_multiple, padding_for, resize_disparity,
-                      resize_image, unpad)
+from .padding import (MAX_DISPARITY_ENLARGEMENT, MAX_UPSCALE, disparity_enlargement, network_size, pad_to_multiple,
+                      padding_for, resize_disparity, resize_image, unpad)
 from .rectification import MAX_CACHED_RECTIFIERS, StereoRectifier
 from .session import default_model_path, int_metadata, open_session
 
@@ -156,10 +156,11 @@ class DepthEstimator:
     camera gives it; ``result.network_size`` says what it ran at.
 
     ``target_disparity`` (px; None, the default: off): where the 99th percentile of the network's disparities is
-    below it, the pair runs a second time enlarged so that it reaches it (at most 1.5x, and 1920 x 1080 network
-    pixels; ``padding.disparity_enlargement``), and that pass is the result. It trades time (1 + up to 2.25 passes)
-    for accuracy on pairs with small disparities (70 kept or improved every frame in docs/accuracy.md).
-    ``result.network_size`` says which size ran, and an INFO log line says when a second pass did.
+    below it, the pair runs a second time enlarged so that it reaches it (at most 1.5x, 4x the input and 1920 x
+    1080 network pixels; ``padding.disparity_enlargement``), and that pass is the result. It trades time (1 + up
+    to 2.25 passes) for accuracy on pairs with small disparities (70 kept or improved every frame in
+    docs/accuracy.md). ``result.network_size`` says which size ran, and an INFO log line says when a second pass
+    did.
     """
 
     def __init__(
@@ -377,7 +378,11 @@ class DepthEstimator:
                      ) -> tuple[tuple[np.ndarray, np.ndarray | None], tuple[int, int]]:
         """``raw`` and ``net_size`` again where the first pass's disparities reach ``target_disparity``; else the
         pair run again at the enlarged size (:func:`rresm_infer.padding.disparity_enlargement`) and that size."""
-        factor = disparity_enlargement(raw[0], self.target_disparity, net_size)  # type: ignore[arg-type]
+        # Past MAX_UPSCALE times the input an enlargement adds pixels and no detail (measured: a 160 x 128 pair
+        # already at 4x lost 0.002 px over 8 synthetic pairs).
+        most = min(MAX_DISPARITY_ENLARGEMENT, MAX_UPSCALE * left.shape[1] / net_size[0])
+        factor = disparity_enlargement(raw[0], self.target_disparity, net_size,  # type: ignore[arg-type]
+                                       max_factor=max(1.0, most))
         if factor == 1.0:
             return raw, net_size
         size = (max(1, int(round(net_size[0] * factor))), max(1, int(round(net_size[1] * factor))))

@@ -314,7 +314,7 @@ def test_small_images_are_enlarged_to_the_models_min_network_side(tmp_path):
     np.testing.assert_allclose(off.disparity, 10.0)
 
 
-def test_small_disparities_run_again_enlarged_to_the_target(constant_model, caplog):
+def test_small_disparities_run_again_enlarged_to_the_target(constant_model, caplog, tmp_path):
     """The constant model answers 10 px at any size. A target of 13 px runs the 64 x 48 pair again at 1.3x
     (83 x 62, padded to the graph's multiple and cropped back), whose 10 px come back as 10 * 64 / 83."""
     est = DepthEstimator(constant_model, focal_px=500.0, baseline_mm=4.0, target_disparity=13)
@@ -326,6 +326,11 @@ def test_small_disparities_run_again_enlarged_to_the_target(constant_model, capl
     assert "ran again at 83x62 (1.30x)" in caplog.text
     # At most 1.5x, and no second pass where the disparities already reach the target.
     assert DepthEstimator(constant_model, target_disparity=100.0).predict(image(0), image(1)).network_size == (96, 72)
+    # Nor past 4x the input: a 16 x 12 pair enlarged to 64 x 48 for a model asking for 48 px has no room left.
+    small = make_model(tmp_path / "small.onnx", c=10.0, metadata={"min_network_side": "48"})
+    tiny = DepthEstimator(small, target_disparity=100.0).predict(image(0, 12, 16), image(1, 12, 16))
+    assert tiny.network_size == (64, 48)
+    np.testing.assert_allclose(tiny.disparity, 10.0 / 4)
     plain = DepthEstimator(constant_model, target_disparity=8.0).predict(image(0), image(1))
     assert plain.network_size == (64, 48)
     np.testing.assert_array_equal(plain.disparity, 10.0)
