@@ -123,6 +123,24 @@ class StereoResult:
 class DepthEstimator:
     """Loads a model once; ``predict`` may be called from many threads at once on one estimator.
 
+    Args:
+        model: ONNX file; None: the shipped model (checked against its card's sha256 and size).
+        calibration: a calibration file (SCARED yaml, JSON, Middlebury calib.txt), a ``StereoCalibration`` or a
+            ``RectifiedCalibration``; None: the inputs are rectified already.
+        providers: "auto", "cpu", "cuda", "tensorrt", "openvino", "openvino-bf16", or onnxruntime provider names.
+        alpha: ``cv2.stereoRectify``'s alpha: -1 OpenCV's default scaling, 0 crop, 1 keep every pixel.
+        scale: run the network at this fraction of the input, in (0, 1] (a request for speed).
+        color_order: "BGR" (OpenCV's) or "RGB": the order of the arrays passed in and of the images returned.
+        warmup, warmup_size: run the network once at construction (below).
+        focal_px, baseline_mm, doffs_px: the geometry of rectified inputs without a calibration (below).
+        intra_op_threads: onnxruntime's (or OpenVINO's) thread count; None: its own choice.
+        alignment_check: measure the rectified rows' vertical misalignment and warn when it is large (below).
+        trt_fp16_enable, trt_engine_cache_path, io_binding: GPU options (below).
+        max_pixels: the largest view (width x height) accepted, read from the file header before decoding.
+        min_confidence: ``valid`` also needs the network's confidence at least this (below).
+        min_network_side: enlarge inputs whose shorter side is under this for the network (below).
+        target_disparity: run pairs with small disparities again, enlarged (below).
+
     ``alignment_check`` (default on, a few ms per pair) measures the vertical misalignment of the rectified pair
     and adds a warning to the result (and the log) when the rows disagree: the calibration does not fit the images.
 

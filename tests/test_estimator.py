@@ -345,3 +345,14 @@ def test_models_without_the_key_are_not_enlarged_and_bad_values_are_refused(cons
         DepthEstimator(constant_model, min_network_side=-1)
     with pytest.raises(ModelError, match="min_network_side"):
         DepthEstimator(make_model(tmp_path / "bad.onnx", c=1.0, metadata={"min_network_side": "big"}))
+
+
+def test_every_argument_has_a_line_in_the_args_block():
+    import inspect
+    import re
+
+    block = DepthEstimator.__doc__.split("Args:")[1].split("\n\n")[0]
+    documented = set(re.findall(r"^ {8}(\w+(?:, \w+)*):", block, flags=re.M))
+    names = {n for line in documented for n in line.split(", ")}
+    arguments = set(inspect.signature(DepthEstimator.__init__).parameters) - {"self"}
+    assert arguments - names == set() and names - arguments == set()
