@@ -109,6 +109,63 @@ def save_atomic(obj: dict, path: Path) -> None:
     os.replace(tmp, path)
 
 
+class CsvLog:
+    """The run's ``log.csv``, one row a step; only the process that writes it (rank 0) opens it.
+
+    Resuming from step ``start_step`` drops the rows a run wrote after its last checkpoint (they are redone); a run
+    from step 0 starts the file afresh with the header. Used as a context manager it closes the file however the
+    run ends (a non-finite loss raises ``FloatingPointError``).
+
+    Args:
+        path: the CSV file.
+        start_step: the step the run starts from (0, or the resumed checkpoint's).
+        enabled: False for the processes that do not write (DDP ranks other than 0).
+    """
+
+    HEADER = ("step", "loss", "loss_pred0", "loss_pred1", "loss_refined", "lr", "sec_per_step", "val_epe")
+
+    def __init__(self, path: Path, start_step: int, enabled: bool = True) -> None:
+        self.file = None
+        if not enabled:
+            return
+        fresh = start_step == 0 or not path.exists()
+        if not fresh:
+            with open(path, newline="") as f:
+                rows = list(csv.reader(f))
+            kept = rows[:1] + [r for r in rows[1:] if r and int(r[0]) <= start_step]
+            with open(path, "w", newline="") as f:
+                csv.writer(f).writerows(kept)
+        self.file = open(path, "w" if fresh else "a", newline="")
+        self.writer = csv.writer(self.file)
+        if fresh:
+            self.writer.writerow(self.HEADER)
+
+    def write(self, row: list) -> None:
+        if self.file is not None:
+            self.writer.writerow(row)
+            self.file.flush()
+
+    def close(self) -> None:
+        if self.file is not None:
+            self.file.close()
+            self.file = None
+
+    def __enter__(self) -> "CsvLog":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def setup_distributed() -> tuple[bool, int, int, int]:
+    """(distributed, rank, world size, local rank): a DDP process group where torchrun's variables are set (NCCL on
+    GPUs, gloo on CPUs), else one process."""
+    if not ("RANK" in os.environ and "WORLD_SIZE" in os.environ):
+        return False, 0, 1, 0
+    dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return True, dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0))
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="rresm_small", help="named config (export/config.py)")
@@ -155,13 +212,7 @@ def config_changes(assignments: list[str], config) -> dict:
 
 
 def train(args: argparse.Namespace) -> Path:
-    distributed = "RANK" in os.environ and "WORLD_SIZE" in os.environ
-    if distributed:
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-        rank, world = dist.get_rank(), dist.get_world_size()
-        local_rank = int(os.environ.get("LOCAL_RANK", 0))
-    else:
-        rank, world, local_rank = 0, 1, 0
+    distributed, rank, world, local_rank = setup_distributed()
     device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -209,19 +260,6 @@ def train(args: argparse.Namespace) -> Path:
         drop_last=True, generator=generator, persistent_workers=args.workers > 0,
     )
 
-    log_path = out / "log.csv"
-    new_log = not log_path.exists() or start_step == 0
-    if not new_log and rank == 0:
-        # Rows past the checkpoint were logged by a run that stopped before saving again: they are redone now.
-        with open(log_path, newline="") as f:
-            rows = list(csv.reader(f))
-        kept = rows[:1] + [r for r in rows[1:] if r and int(r[0]) <= start_step]
-        with open(log_path, "w", newline="") as f:
-            csv.writer(f).writerows(kept)
-    log = open(log_path, "w" if new_log else "a", newline="")
-    writer = csv.writer(log)
-    if new_log and rank == 0:
-        writer.writerow(["step", "loss", "loss_pred0", "loss_pred1", "loss_refined", "lr", "sec_per_step", "val_epe"])
     progress = None
     if rank == 0 and not args.no_progress:
         from tqdm import tqdm
@@ -233,46 +271,46 @@ def train(args: argparse.Namespace) -> Path:
         save_atomic({**state, "optimizer": optimizer.state_dict()}, out / "latest.pt")
         save_atomic({**state, "training_data": args.data, "crop": list(crop), "batch": args.batch * world}, out / "model.pt")
 
-    step, epoch = start_step, 0
-    ddp.train()
-    while step < args.steps:
-        if sampler is not None:
-            sampler.set_epoch(epoch)
-        for batch in loader:
-            if step >= args.steps:
-                break
-            t0 = time.perf_counter()
-            left, right = batch["left"].to(device), batch["right"].to(device)
-            gt = batch["disparity"].to(device)
-            with autocast_context(device, bf16):
-                pred = ddp(left, right)
-            loss, parts = stage_losses(pred, gt, config.max_disparity)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            step += 1
-            dt = time.perf_counter() - t0
-            if rank == 0:
-                val_epe = ""
-                if val_set is not None and (step % args.val_every == 0 or step == args.steps):
-                    val_epe = f"{validate(model, val_set, device, bf16, config.max_disparity):.4f}"
-                writer.writerow([step, f"{float(loss.detach()):.4f}", *(f"{float(p.detach()):.4f}" for p in parts),
-                                 optimizer.param_groups[0]["lr"], f"{dt:.3f}", val_epe])
-                log.flush()
-                if step % args.save_every == 0 or step == args.steps:
-                    checkpoint(step)
-                if progress is not None:
-                    progress.set_postfix(loss=f"{float(loss.detach()):.3f}", **({"val_epe": val_epe} if val_epe else {}))
-                    progress.update(1)
-            if not math.isfinite(float(loss.detach())):
-                raise FloatingPointError(f"loss became {float(loss.detach())} at step {step}")
-        epoch += 1
-    extra = {"replica_max_abs_diff": replica_max_difference(model)} if distributed else {}
-    if rank == 0:
-        checkpoint(step, **extra)
+    with CsvLog(out / "log.csv", start_step, enabled=rank == 0) as log:
+        step, epoch = start_step, 0
+        ddp.train()
+        while step < args.steps:
+            if sampler is not None:
+                sampler.set_epoch(epoch)
+            for batch in loader:
+                if step >= args.steps:
+                    break
+                t0 = time.perf_counter()
+                left, right = batch["left"].to(device), batch["right"].to(device)
+                gt = batch["disparity"].to(device)
+                with autocast_context(device, bf16):
+                    pred = ddp(left, right)
+                loss, parts = stage_losses(pred, gt, config.max_disparity)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                step += 1
+                dt = time.perf_counter() - t0
+                if rank == 0:
+                    val_epe = ""
+                    if val_set is not None and (step % args.val_every == 0 or step == args.steps):
+                        val_epe = f"{validate(model, val_set, device, bf16, config.max_disparity):.4f}"
+                    log.write([step, f"{float(loss.detach()):.4f}", *(f"{float(p.detach()):.4f}" for p in parts),
+                               optimizer.param_groups[0]["lr"], f"{dt:.3f}", val_epe])
+                    if step % args.save_every == 0 or step == args.steps:
+                        checkpoint(step)
+                    if progress is not None:
+                        progress.set_postfix(loss=f"{float(loss.detach()):.3f}",
+                                             **({"val_epe": val_epe} if val_epe else {}))
+                        progress.update(1)
+                if not math.isfinite(float(loss.detach())):
+                    raise FloatingPointError(f"loss became {float(loss.detach())} at step {step}")
+            epoch += 1
+        extra = {"replica_max_abs_diff": replica_max_difference(model)} if distributed else {}
+        if rank == 0:
+            checkpoint(step, **extra)
     if progress is not None:
         progress.close()
-    log.close()
     if distributed:
         dist.barrier()
         dist.destroy_process_group()

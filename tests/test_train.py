@@ -10,7 +10,7 @@ import torch
 from export.config import CONFIGS, get_config
 from export.loss import stage_losses
 from export.rresm import Predictions, RRESM
-from export.train import config_changes, load_checkpoint, main as train_main
+from export.train import CsvLog, config_changes, load_checkpoint, main as train_main
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -68,6 +68,23 @@ def test_checkpoint_resume_and_log(tmp_path):
     assert rows[-1].split(",")[5] == "0.00025"
     assert rows[0].startswith("step,loss") and [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"]
     assert rows[2].split(",")[-1] != ""  # validation EPE at step 2
+
+
+def test_csv_log_is_written_by_one_process_and_closed_however_the_run_ends(tmp_path):
+    path = tmp_path / "log.csv"
+    path.write_text("step,loss\n1,0.5\n2,0.4\n3,0.3\n")
+    with CsvLog(path, start_step=0, enabled=False) as other_rank:  # a DDP rank other than 0: never opens it
+        other_rank.write([9, 9.0])
+    assert path.read_text() == "step,loss\n1,0.5\n2,0.4\n3,0.3\n"
+    with pytest.raises(FloatingPointError):
+        with CsvLog(path, start_step=2) as log:  # resumed at step 2: row 3 is redone
+            log.write([3, 0.25])
+            raise FloatingPointError("loss became nan")
+    assert log.file is None
+    assert path.read_text().splitlines() == ["step,loss", "1,0.5", "2,0.4", "3,0.25"]
+    with CsvLog(path, start_step=0) as fresh:
+        fresh.write([1, 0.9])
+    assert path.read_text().splitlines() == [",".join(CsvLog.HEADER), "1,0.9"]
 
 
 def test_ddp_two_cpu_processes_keep_weights_equal(tmp_path):
