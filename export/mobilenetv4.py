@@ -12,19 +12,40 @@ import re
 import torch
 from torch import nn
 
-# timm's block codes, stage by stage: er = EdgeResidual (FusedIB), uir = UniversalInvertedResidual.
+# timm's block codes, one block a line (timm/models/mobilenetv3.py _gen_mobilenet_v4, "medium"): er =
+# EdgeResidual (FusedIB), uir = UniversalInvertedResidual; a = its start depthwise kernel, k = its middle one
+# (0: none), which make it ExtraDW (both), IB (middle only), ConvNeXt (start only) or FFN (neither).
 MNV4_CONV_MEDIUM: list[list[str]] = [
-    ["er_r1_k3_s2_e4_c48"],
-    ["uir_r1_a3_k5_s2_e4_c80", "uir_r1_a3_k3_s1_e2_c80"],
+    # stage 0, 112x112 in
     [
-        "uir_r1_a3_k5_s2_e6_c160", "uir_r2_a3_k3_s1_e4_c160", "uir_r1_a3_k5_s1_e4_c160",
-        "uir_r1_a3_k3_s1_e4_c160", "uir_r1_a3_k0_s1_e4_c160", "uir_r1_a0_k0_s1_e2_c160",
-        "uir_r1_a3_k0_s1_e4_c160",
+        "er_r1_k3_s2_e4_c48",  # FusedIB
     ],
+    # stage 1, 56x56 in
     [
-        "uir_r1_a5_k5_s2_e6_c256", "uir_r1_a5_k5_s1_e4_c256", "uir_r2_a3_k5_s1_e4_c256",
-        "uir_r1_a0_k0_s1_e4_c256", "uir_r1_a3_k0_s1_e4_c256", "uir_r1_a3_k5_s1_e2_c256",
-        "uir_r1_a5_k5_s1_e4_c256", "uir_r2_a0_k0_s1_e4_c256", "uir_r1_a5_k0_s1_e2_c256",
+        "uir_r1_a3_k5_s2_e4_c80",  # ExtraDW
+        "uir_r1_a3_k3_s1_e2_c80",  # ExtraDW
+    ],
+    # stage 2, 28x28 in
+    [
+        "uir_r1_a3_k5_s2_e6_c160",  # ExtraDW
+        "uir_r2_a3_k3_s1_e4_c160",  # ExtraDW
+        "uir_r1_a3_k5_s1_e4_c160",  # ExtraDW
+        "uir_r1_a3_k3_s1_e4_c160",  # ExtraDW
+        "uir_r1_a3_k0_s1_e4_c160",  # ConvNeXt
+        "uir_r1_a0_k0_s1_e2_c160",  # FFN
+        "uir_r1_a3_k0_s1_e4_c160",  # ConvNeXt
+    ],
+    # stage 3, 14x14 in
+    [
+        "uir_r1_a5_k5_s2_e6_c256",  # ExtraDW
+        "uir_r1_a5_k5_s1_e4_c256",  # ExtraDW
+        "uir_r2_a3_k5_s1_e4_c256",  # ExtraDW
+        "uir_r1_a0_k0_s1_e4_c256",  # FFN
+        "uir_r1_a3_k0_s1_e4_c256",  # ConvNeXt
+        "uir_r1_a3_k5_s1_e2_c256",  # ExtraDW
+        "uir_r1_a5_k5_s1_e4_c256",  # ExtraDW
+        "uir_r2_a0_k0_s1_e4_c256",  # FFN
+        "uir_r1_a5_k0_s1_e2_c256",  # ConvNeXt
     ],
 ]
 STEM_CHANNELS = 32
