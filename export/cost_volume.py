@@ -14,16 +14,15 @@ def groupwise_correlation(left: torch.Tensor, right: torch.Tensor, groups: int) 
 def build_gwc_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, groups: int) -> torch.Tensor:
     """Eq. (1): CV(g, d, y, x) = (G / C) <F_l^g(y, x), F_r^g(y, x - d)>, zero where x < d.
 
-    left, right: [N, C, H, W]; ``max_disp`` disparities at this resolution -> [N, G, D, H, W].
-    Written as one left zero pad of the right features, then a loop over d of slice-multiply-sum, then a stack:
-    this exports to a small ONNX graph that runs fast, unlike in-place slice assignment (thousands of nodes) or
-    ``unfold`` (not exportable), and stays valid for any width, also W < D.
-    The factor G / C multiplies the left features once rather than each of the D products: in an int8 QDQ graph
-    the left features then reach the D Muls from that float Mul, not from a DequantizeLinear, which onnxruntime
-    would copy once per consumer (D dequantisations of the feature map, 30 ms of 124 at 512x640).
+    left, right: [N, C, H, W]; ``max_disp`` disparities at this resolution -> [N, G, D, H, W]. One left zero pad of
+    the right features, a slice-multiply-sum per d, a stack: valid for any width, also W < D.
     """
     if left.shape[1] % groups:
         raise ValueError(f"{left.shape[1]} feature channels do not split into {groups} groups")
+    # NOTE: this form exports to a small, fast ONNX graph, where in-place slice assignment gives thousands of nodes
+    # and unfold does not export. The factor G / C goes on the left features once, not on each of the D products: in
+    # an int8 QDQ graph they then reach the D Muls from a float Mul, not from a DequantizeLinear that onnxruntime
+    # would copy once per consumer (docs/speed.md).
     w = left.shape[-1]
     left = left * (groups / int(left.shape[1]))  # int(): a constant in the graph, not a Shape-Gather-Div chain
     right = F.pad(right, (max_disp - 1, 0))  # [N, C, H, W + D - 1]; the zeros give CV = 0 where x < d

@@ -25,12 +25,8 @@ class DisparityHead(nn.Module):
     mode "full" (the release): trilinear upsample of the cost to [max_disp, H, W], softmax over all max_disp
     disparities, expectation over d = 0..max_disp-1. Memory: max_disp x H x W floats (1 GB at 1024x1280).
     mode "quarter": softmax over the D = max_disp/4 planes at 1/4, expectation of 4 d, a fixed [1 2 1] / 4 blur in H
-    and W, bilinear upsample of the disparity map; 16 x less memory and work, at the cost of sub-quarter-pixel detail
-    that HFDO is there to restore. The blur has a zero at the 1/4 grid's Nyquist frequency: the hourglass's last
-    stride-2 ConvTranspose3d (k3, the release's) gives even and odd 1/4 positions different tap counts, and trained
-    models keep a period-2 checkerboard there that "full" mode's trilinear upsample of the cost hides but a bilinear
-    upsample of the disparity shows as a period-8 grid of about +-1 px (measured: the blur alone, added to a
-    1200-step model without retraining, took its EPE on four held-out synthetic pairs from 1.88 to 1.70 px).
+    and W, then the upsampling of the disparity map; 16 x less memory and work, at the cost of sub-quarter-pixel
+    detail that HFDO is there to restore.
     """
 
     def __init__(self, c: int, max_disp: int, mode: str = "full", window: int = 0, sharpness: float = 20.0,
@@ -54,7 +50,10 @@ class DisparityHead(nn.Module):
         self.upsample = upsample
         self.head = nn.Sequential(convbn3d(c, c), nn.Conv3d(c, 1, 3, 1, 1, bias=False))
         taps = torch.tensor([1.0, 2.0, 1.0]) / 4.0
-        # Not in the state dict: a fixed filter, like HFDO's Haar kernels, but nothing a checkpoint needs to carry.
+        # NOTE: the hourglass's last stride-2 ConvTranspose3d (k3) gives even and odd 1/4 positions different tap
+        # counts, and trained models keep that period-2 checkerboard; this blur has its zero at the 1/4 grid's
+        # Nyquist frequency and removes it (docs/model.md has what it measured). Not in the state dict: a fixed
+        # filter, like HFDO's Haar kernels, that no checkpoint needs to carry.
         self.register_buffer("smooth", (taps[:, None] * taps[None, :])[None, None], persistent=False)
 
     def forward(self, cost: torch.Tensor, size: tuple[int, int], context: torch.Tensor | None = None) -> torch.Tensor:
