@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .mca import MCA
+from .mca import MCA, MambaOptions
 
 
 def convbn3d(cin: int, cout: int, k: int = 3, stride: int = 1, relu: bool = True) -> nn.Sequential:
@@ -27,7 +27,7 @@ class Hourglass3D(nn.Module):
     Without MCA (ablation) the skips are GwcNet's plain 1x1x1 redirections.
     """
 
-    def __init__(self, c: int, use_mca: bool = True, **mamba: int) -> None:
+    def __init__(self, c: int, use_mca: bool = True, mamba: MambaOptions = MambaOptions()) -> None:
         super().__init__()
         self.conv1 = convbn3d(c, 2 * c, stride=2)
         self.conv2 = convbn3d(2 * c, 2 * c)
@@ -37,8 +37,8 @@ class Hourglass3D(nn.Module):
         self.conv6 = deconvbn3d(2 * c, c)
         self.redir1 = convbn3d(c, c, k=1, relu=False)
         self.redir2 = convbn3d(2 * c, 2 * c, k=1, relu=False)
-        self.mca1 = MCA(c, **mamba) if use_mca else nn.Identity()
-        self.mca2 = MCA(2 * c, **mamba) if use_mca else nn.Identity()
+        self.mca1 = MCA(c, mamba.d_state, mamba.d_conv, mamba.expand) if use_mca else nn.Identity()
+        self.mca2 = MCA(2 * c, mamba.d_state, mamba.d_conv, mamba.expand) if use_mca else nn.Identity()
         self.relu = nn.ReLU(inplace=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -51,10 +51,10 @@ class Hourglass3D(nn.Module):
 class CostAggregation(nn.Module):
     """Group-wise volume [N, G, D, H, W] -> (cost0, hourglass output), both [N, c, D, H, W]."""
 
-    def __init__(self, groups: int, c: int, use_mca: bool = True, **mamba: int) -> None:
+    def __init__(self, groups: int, c: int, use_mca: bool = True, mamba: MambaOptions = MambaOptions()) -> None:
         super().__init__()
         self.dres0 = convbn3d(groups, c)
-        self.hourglass = Hourglass3D(c, use_mca, **mamba)
+        self.hourglass = Hourglass3D(c, use_mca, mamba)
 
     def forward(self, volume: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         cost0 = self.dres0(volume)

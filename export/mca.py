@@ -1,12 +1,28 @@
 """3D Mamba Coordinate Attention (paper Sec. 3.3, Eqs. 2-5), in the form the authors released."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
+from .mamba2 import Mamba2
 from .norm import InstanceNorm
 
-from .mamba2 import Mamba2
+
+@dataclass(frozen=True)
+class MambaOptions:
+    """The Bi-Mamba2's sizes in every MCA of a model (config fields ``mamba_*``; the release's values).
+
+    Args:
+        d_state: SSM state size per head.
+        d_conv: width of the causal depthwise conv before the scan.
+        expand: inner width as a multiple of the channels.
+    """
+
+    d_state: int = 128
+    d_conv: int = 4
+    expand: int = 8
 
 
 def axis_maxima(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

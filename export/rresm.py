@@ -13,6 +13,7 @@ from .cost_volume import build_gwc_volume
 from .edge_snap import EdgeSnap
 from .feature import FeatureNet
 from .hfdo import HFDO
+from .mca import MambaOptions
 from .photometric import PhotometricRefinement
 from .regression import HEAD_CONFIDENCE_DEFINITION, DisparityHead
 from .upsample import ConvexUpsample
@@ -47,9 +48,9 @@ class RRESM(nn.Module):
     def __init__(self, config: RRESMConfig) -> None:
         super().__init__()
         self.config = config
-        mamba = dict(d_state=config.mamba_d_state, d_conv=config.mamba_d_conv, expand=config.mamba_expand)
+        mamba = MambaOptions(config.mamba_d_state, config.mamba_d_conv, config.mamba_expand)
         self.feature = FeatureNet(config.feature_channels, config.decoder_width)
-        self.aggregation = CostAggregation(config.groups, config.cost_channels, config.use_mca, **mamba)
+        self.aggregation = CostAggregation(config.groups, config.cost_channels, config.use_mca, mamba)
         if config.upsample not in ("bilinear", "convex"):
             raise ValueError(f"unknown upsample {config.upsample!r}")
         head = dict(mode=config.regression, window=config.regression_window, sharpness=config.regression_sharpness)
