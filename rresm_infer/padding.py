@@ -78,14 +78,17 @@ def disparity_enlargement(disparity: np.ndarray, target_px: float, size: tuple[i
     """How much larger (>= 1) the network should run than ``size`` (width, height), given the ``disparity`` it
     found there (network px), for the 99th percentile of that disparity to reach ``target_px``: the model is less
     exact on small disparities, and enlarging the pair scales them up. At most ``max_factor``, and only up to
-    ``max_pixels`` network pixels; 1.0 where the disparities are already large enough or none is finite."""
+    ``max_pixels`` network pixels; 1.0 where the disparities are already large enough, or none is finite and
+    positive."""
     if not (target_px > 0 and max_factor >= 1):
         raise ValueError(f"target_px must be > 0 and max_factor >= 1, got {target_px}, {max_factor}")
     finite = disparity[np.isfinite(disparity)]
     if finite.size == 0:
         return 1.0
     top = float(np.percentile(finite, TARGET_QUANTILE))
-    wanted = target_px / top if top > 0 else max_factor
+    if top <= 0:  # no positive disparity (identical views, a blank frame): enlarging would only cost time
+        return 1.0
+    wanted = target_px / top
     room = float(np.sqrt(max_pixels / (size[0] * size[1])))
     return max(1.0, min(wanted, max_factor, room))
 

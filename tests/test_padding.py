@@ -100,7 +100,7 @@ def test_disparity_enlargement_ignores_non_finite_values_and_refuses_bad_targets
     d[:, :5] = 35.0  # the finite half alone counts: 70 / 35 = 2, capped at 1.5
     assert disparity_enlargement(d, 70.0, (640, 512)) == 1.5
     assert disparity_enlargement(d, 42.0, (640, 512)) == pytest.approx(1.2)
-    assert disparity_enlargement(np.zeros((4, 4)), 70.0, (640, 512)) == 1.5  # zero disparity: as far as allowed
+    assert disparity_enlargement(np.zeros((4, 4)), 70.0, (640, 512)) == 1.0  # no positive disparity: nothing to scale
     for target in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="target_px"):
             disparity_enlargement(d, target, (640, 512))
