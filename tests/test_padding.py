@@ -106,3 +106,17 @@ def test_disparity_enlargement_ignores_non_finite_values_and_refuses_bad_targets
             disparity_enlargement(d, target, (640, 512))
     with pytest.raises(ValueError, match="max_factor"):
         disparity_enlargement(d, 70.0, (640, 512), max_factor=0.5)
+
+
+@settings(max_examples=80, deadline=None)
+@given(values=st.lists(st.floats(-5, 300, allow_nan=False), min_size=1, max_size=60),
+       target=st.floats(1, 400), w=st.integers(1, 3000), h=st.integers(1, 3000))
+def test_disparity_enlargement_stays_in_bounds_and_never_overshoots(values, target, w, h):
+    d = np.array(values, dtype=np.float32)
+    factor = disparity_enlargement(d, target, (w, h))
+    assert 1.0 <= factor <= 1.5
+    assert w * h * factor * factor <= max(w * h, 1920 * 1080) * (1 + 1e-9)
+    top = float(np.percentile(d, 99))
+    if factor > 1.0:
+        assert top > 0 and top * factor <= target * (1 + 1e-9)  # enlarged only as far as the target
+    assert disparity_enlargement(d, target * 2, (w, h)) >= factor  # a higher target never enlarges less
