@@ -11,6 +11,10 @@ to the pooled real frames, for colour and for gradients, in 8-bit units.
 
 Real frames are brought to the rendered size (area resampling, or cubic when they are smaller) so that both are
 compared at the same focal length in pixels; the real frames' own sizes are in the rows.
+
+With ``--pairs`` (real rectified pairs with GT disparity, at their own size) a second table says how much of the
+faint detail both views share (``shared_texture``), for those pairs and the rendered looks: a matcher's evidence
+where the texture is weak, which a renderer can get wrong while every single-image statistic above matches.
 """
 from __future__ import annotations
 
@@ -171,6 +175,68 @@ def markdown_table(rows: Sequence[SetComparison], real_rows: Sequence[tuple[str,
     return head + text
 
 
+# Bins of the left view's grey standard deviation over 9 x 9 (8-bit levels): faint, weak and moderate texture.
+TEXTURE_BINS: tuple[tuple[float, float], ...] = ((0.0, 2.0), (2.0, 4.0), (4.0, 8.0))
+
+
+def shared_texture(pairs: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+                   bins: Sequence[tuple[float, float]] = TEXTURE_BINS) -> list[float]:
+    """How much of what is faint in an image both views share, per bin of the left view's local grey std.
+
+    ``pairs``: (left, right RGB uint8, left disparity px, bool mask of the pixels to use: GT known and visible in
+    the right view). The right view is warped onto the left by the disparity; both greys are high-passed (each
+    minus its 5 x 5 mean), and each bin gives their correlation over its pixels, pooled over the pairs: 1 where the
+    faint detail is surface texture both cameras see, 0 where it is noise drawn apart for each view (a matcher's
+    evidence there, or the lack of it). NaN for a bin with under 100 pixels.
+    """
+    pooled: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in bins]
+    for left, right, disparity, mask in pairs:
+        grey_l = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        grey_r = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        h, w = grey_l.shape
+        d = np.where(mask, disparity, 0.0).astype(np.float32)
+        xs = np.arange(w, dtype=np.float32)[None, :] - d
+        ys = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w)).copy()
+        warped = cv2.remap(grey_r, xs, ys, cv2.INTER_LINEAR)
+        high_l, high_r = grey_l - cv2.blur(grey_l, (5, 5)), warped - cv2.blur(warped, (5, 5))
+        mean = cv2.blur(grey_l, (9, 9))
+        std = np.sqrt(np.maximum(cv2.blur(grey_l * grey_l, (9, 9)) - mean * mean, 0.0))
+        use = mask & (xs >= 2)  # the 5 x 5 mean of the warped view needs its neighbours inside the image
+        for k, (lo, hi) in enumerate(bins):
+            sel = use & (std >= lo) & (std < hi)
+            pooled[k].append((high_l[sel], high_r[sel]))
+    out = []
+    for parts in pooled:
+        a = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0)
+        b = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0)
+        out.append(float(np.corrcoef(a, b)[0, 1]) if a.size >= 100 else math.nan)
+    return out
+
+
+def shared_texture_rows(folders: Sequence[Path], rendered: dict[str, Sequence]) -> list[dict]:
+    """:func:`shared_texture` of each folder's GT pairs (visible pixels where an occlusion mask is given) and of each
+    rendered set (``SyntheticPair``s: their exact disparity, pixels the right camera sees)."""
+    from rresm_infer.evaluation.evaluate import load_sample, select_pairs
+
+    rows = []
+    for folder in folders:
+        samples = [load_sample(p) for p in select_pairs(folder)]
+        pairs = [(s.left, s.right, s.gt, np.isfinite(s.gt) & (s.gt > 0)
+                  & (s.nonoccluded if s.nonoccluded is not None else True)) for s in samples]
+        rows.append({"name": folder.name, "pairs": len(pairs), "correlation": shared_texture(pairs)})
+    for name, looks in rendered.items():
+        pairs = [(p.left, p.right, p.disparity_left, ~p.occlusion_left) for p in looks]
+        rows.append({"name": name, "pairs": len(pairs), "correlation": shared_texture(pairs)})
+    return rows
+
+
+def shared_texture_table(rows: Sequence[dict]) -> str:
+    head = ("| set | pairs | " + " | ".join(f"grey std {lo:g}-{hi:g}" for lo, hi in TEXTURE_BINS) + " |\n|"
+            + "---|" * (2 + len(TEXTURE_BINS)) + "\n")
+    return head + "".join(f"| {r['name']} | {r['pairs']} | " + " | ".join(f"{c:.2f}" for c in r["correlation"])
+                          + " |\n" for r in rows)
+
+
 def load_real(path: Path, size: tuple[int, int]) -> np.ndarray | None:
     """An RGB frame at ``size`` (height, width): area resampling down, cubic up; alpha dropped. None: unreadable."""
     raw = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -190,6 +256,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--height", type=int, default=512)
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--focal", type=float, default=517.5, help="px; SCARED's at half size")
+    parser.add_argument("--pairs", type=Path, nargs="+", default=[],
+                        help="real rectified pairs with GT disparity (rresm-eval's layouts), for the shared-texture "
+                             "table: each folder one row, at its own size")
     parser.add_argument("--json", type=Path, help="also write the rows as JSON")
     args = parser.parse_args(argv)
     size = (args.height, args.width)
@@ -203,9 +272,16 @@ def main(argv: list[str] | None = None) -> None:
     rows = compare_sets(real, rendered)
     print(markdown_table(rows, [(p.parent.name + "/" + p.name, image_statistics(im))
                                 for p, im in zip(args.real, real)]), end="")
+    document = {"size": size, "focal_px": args.focal, "real": [str(p) for p in args.real],
+                "rows": [asdict(r) for r in rows]}
+    if args.pairs:
+        shared = shared_texture_rows(args.pairs, {name: [render_pair(args.seed + i, *size, args.focal,
+                                                                     look=LOOKS[name]) for i in range(args.count)]
+                                                  for name in (args.look or ["textured", "endoscopic"])})
+        print(shared_texture_table(shared), end="")
+        document["shared_texture"] = {"bins": [list(b) for b in TEXTURE_BINS], "rows": shared}
     if args.json is not None:
-        args.json.write_text(json.dumps({"size": size, "focal_px": args.focal, "real": [str(p) for p in args.real],
-                                         "rows": [asdict(r) for r in rows]}, indent=1) + "\n")
+        args.json.write_text(json.dumps(document, indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -72,3 +72,26 @@ def test_an_unreadable_real_frame_is_one_line_and_exit_2(tmp_path):
                          capture_output=True, text=True)
     assert run.returncode == 2
     assert run.stderr.strip() == f"{bad}: not a readable image"
+
+
+def test_shared_texture_is_the_share_of_the_faint_detail_both_views_see():
+    """A white texture of std 10 seen by both views, each adding its own white noise of std 10: the high-passed
+    views correlate by 10^2 / (10^2 + 10^2) = 0.5; without the noise exactly 1; with noise alone 0."""
+    rng = np.random.default_rng(0)
+    h, w, d = 120, 160, 5
+    scene = rng.normal(0.0, 10.0, (h, w + d))
+
+    def rgb(grey: np.ndarray) -> np.ndarray:
+        return np.repeat(np.clip(np.rint(128.0 + grey), 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+
+    left, right = scene[:, :w], scene[:, d:d + w]  # right[y, x - d] = left[y, x]: disparity d everywhere
+    disparity, mask = np.full((h, w), float(d), np.float32), np.ones((h, w), bool)
+    everything = ((0.0, 1e9),)
+    (alike,) = st.shared_texture([(rgb(left), rgb(right), disparity, mask)], everything)
+    assert alike == pytest.approx(1.0, abs=1e-6)
+    noisy = [(rgb(left + rng.normal(0, 10, (h, w))), rgb(right + rng.normal(0, 10, (h, w))), disparity, mask)]
+    assert st.shared_texture(noisy, everything)[0] == pytest.approx(0.5, abs=0.03)
+    apart = [(rgb(rng.normal(0, 10, (h, w))), rgb(rng.normal(0, 10, (h, w))), disparity, mask)]
+    assert abs(st.shared_texture(apart, everything)[0]) < 0.03
+    # Every pixel left out by the mask: NaN rather than a number from nothing.
+    assert math.isnan(st.shared_texture([(rgb(left), rgb(right), disparity, ~mask)], everything)[0])
