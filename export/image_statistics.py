@@ -29,6 +29,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from rresm_infer.evaluation.evaluate import load_sample, select_pairs
+
 from .synthetic import LOOKS, render_pair
 
 # A gradient below 2 grey levels per px is flat to a matcher: 8-bit noise alone reaches about that.
@@ -216,8 +218,6 @@ def shared_texture(pairs: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, np.
 def shared_texture_rows(folders: Sequence[Path], rendered: dict[str, Sequence]) -> list[dict]:
     """:func:`shared_texture` of each folder's GT pairs (visible pixels where an occlusion mask is given) and of each
     rendered set (``SyntheticPair``s: their exact disparity, pixels the right camera sees)."""
-    from rresm_infer.evaluation.evaluate import load_sample, select_pairs
-
     rows = []
     for folder in folders:
         samples = [load_sample(p) for p in select_pairs(folder)]

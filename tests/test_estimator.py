@@ -1,3 +1,5 @@
+import inspect
+import re
 import threading
 
 import cv2
@@ -348,9 +350,6 @@ def test_models_without_the_key_are_not_enlarged_and_bad_values_are_refused(cons
 
 
 def test_every_argument_has_a_line_in_the_args_block():
-    import inspect
-    import re
-
     block = DepthEstimator.__doc__.split("Args:")[1].split("\n\n")[0]
     documented = set(re.findall(r"^ {8}(\w+(?:, \w+)*):", block, flags=re.M))
     names = {n for line in documented for n in line.split(", ")}
