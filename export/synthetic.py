@@ -787,8 +787,10 @@ def render_pair(seed: int, height: int, width: int, focal_px: float = 1035.0, ba
 
     yy, xx = np.ogrid[0:height, 0:width]
     r2 = (((xx - cam.cx) ** 2 + (yy - cam.cy) ** 2) / (cam.cx ** 2 + cam.cy ** 2)).astype(np.float32)
+    # Sensor noise 0.2-1 % of full scale (0.5-2.5 grey levels), log-uniform: more buries the faint texture deeper
+    # than a real camera does (export/image_statistics.py shared_texture, docs/accuracy.md).
     finish = {"spec_gain": rng.uniform(0.5, 1.0), "blur": rng.uniform(0.0, 1.2) * look.blur_scale,
-              "noise": rng.uniform(0.003, 0.02)}
+              "noise": float(np.exp(rng.uniform(np.log(0.002), np.log(0.01))))}
     vignette = np.float32(0.0) if clean else np.float32(_draw(rng, look.vignette))
     # One exposure for both views (auto-exposure on the left image): near tissue bright, far tissue dark.
     exposure = _draw(rng, look.exposure) / max(float(np.percentile(colour_l[::4, ::4].max(axis=-1), 90)), 1e-12)
