@@ -17,7 +17,9 @@ def report(tmp_path_factory):
     pytest.importorskip("torch")  # the torch-fp32 row runs the shipped checkpoint in PyTorch
     out = tmp_path_factory.mktemp("bench") / "bench.json"
     models = Path(__file__).resolve().parents[1] / "models"
-    result = CliRunner().invoke(main, ["--model", str(models / "rresm_default.onnx"), "--checkpoint",
+    # --previous names the same graph: its row must then time and count like ort-fp32's.
+    result = CliRunner().invoke(main, ["--model", str(models / "rresm_default.onnx"), "--previous",
+                                       str(models / "rresm_default.onnx"), "--checkpoint",
                                        str(models / "rresm_default.pt"), "--sizes", "64x96,96x128", "--repeats", "3",
                                        "--json", str(out)])
     assert result.exit_code == 0, result.output
@@ -32,7 +34,7 @@ def test_json_structure(report):
     # The shipped graph carries the optimize rewrites already (the export applies them): no ort-fp32-opt row.
     from rresm_infer.tools.benchmark import openvino_rows
 
-    assert paths == {"ort-fp32", "torch-fp32", "sgbm", *(name for _, name in openvino_rows())}
+    assert paths == {"ort-fp32", "ort-fp32:previous", "torch-fp32", "sgbm", *(name for _, name in openvino_rows())}
     assert {tuple(r["size"]) for r in data["results"]} == {(64, 96), (96, 128)}
     for r in data["results"]:
         assert set(r["stages_ms"]) == set(STAGES)
@@ -59,8 +61,31 @@ def test_stage_times_sum_to_total(report):
 
 
 def test_table_printed(report):
-    _, output = report
+    data, output = report
     assert "ort-fp32" in output and "GFLOP/s" in output and "sgemm" in output
+    for r in data["results"]:
+        if r["path"] == "ort-fp32:previous":
+            ratio = r["speedup_vs_ort-fp32"]  # the model's time over the previous one's
+            assert f"{r['size'][0]}x{r['size'][1]}: the model takes {ratio:.3f}x the previous model's time" in output
+
+
+def test_previous_model_counts_its_own_graph(tmp_path):
+    """The --previous row is another network: its FLOPs come from its own graph, padded to its own pad_multiple."""
+    from rresm_infer.tools.benchmark import available_rows, graph_flops
+
+    w = helper.make_tensor("w", TensorProto.FLOAT, [8, 3, 3, 3], np.ones(8 * 27, np.float32))
+    graph = helper.make_graph([helper.make_node("Conv", ["x", "w"], ["y"], pads=[1, 1, 1, 1])], "g",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["N", 3, "H", "W"])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)], [w])
+    toy = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    helper.set_model_props(toy, {"pad_multiple": "8"})
+    path = tmp_path / "previous.onnx"
+    onnx.save(toy, str(path))
+    assert graph_flops(str(path), 10, 13) == 2 * 8 * 16 * 16 * 27  # 10x13 padded to 16x16
+    model = Path(__file__).resolve().parents[1] / "models" / "rresm_default.onnx"
+    rows = available_rows(model, None, (), tmp_path, 1, previous=path)
+    assert [(r.name, r.model, r.own_flops) for r in rows[:2]] == [("ort-fp32", str(model), False),
+                                                                   ("ort-fp32:previous", str(path), True)]
 
 
 def test_flops_of_a_known_graph(tmp_path):

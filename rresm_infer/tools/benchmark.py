@@ -1,9 +1,11 @@
 """rresm-bench: per-pair latency by stage, peak memory, FLOPs and achieved GFLOP/s of every available CPU path.
 
-    rresm-bench [--model M.onnx] [--checkpoint C.pt] [--int8 M.int8.onnx] [--quick] [--json out.json]
+    rresm-bench [--model M.onnx] [--previous OLD.onnx] [--checkpoint C.pt] [--int8 M.int8.onnx] [--quick] [--json out.json]
 
 Paths (rows), each through the same SDK pipeline (rectify -> pre-process -> inference -> depth):
   ort-fp32          the model on onnxruntime's CPU provider, intra-op threads = physical cores
+  ort-fp32:previous an earlier model on the same provider (only with --previous): a new model's cost against the
+                    one it replaces, timed in the same rounds; its FLOPs are its own graph's
   ort-fp32-opt      the same weights after ``rresm_infer.tools.optimize``, only where that rewrites something: the export
                     applies it, so a current model has no such row (it is for graphs exported before)
   ort-int8          a model written by ``rresm_infer.tools.quantize`` (only with --int8; never chosen silently; several
@@ -47,6 +49,7 @@ STAGES = ("rectify", "preprocess", "inference", "depth", "other")
 FULL_SIZES = ((512, 640), (1024, 1280))  # (height, width)
 QUICK_SIZES = ((256, 320),)
 MATMUL_N = 2048
+PREVIOUS_ROW = "ort-fp32:previous"
 
 
 @dataclass(frozen=True)
@@ -58,6 +61,7 @@ class RowSpec:
     model: str | None = None  # ONNX file (onnx rows; torch rows use it for the graph contract)
     checkpoint: str | None = None  # torch rows: .pt with {config, state_dict}
     threads: int = 1
+    own_flops: bool = False  # another network (--previous), not the model in another precision or op order
 
 
 # ---------------------------------------------------------------------------------------------------- machine
@@ -292,10 +296,12 @@ def summary(values: list[float]) -> dict[str, float]:
 
 
 def available_rows(model: Path, checkpoint: Path | None, int8: tuple[Path, ...], workdir: Path,
-                   threads: int) -> list[RowSpec]:
+                   threads: int, previous: Path | None = None) -> list[RowSpec]:
     from .optimize import optimize_file
 
     rows = [RowSpec("ort-fp32", "onnx", str(model), threads=threads)]
+    if previous is not None:
+        rows.append(RowSpec(PREVIOUS_ROW, "onnx", str(previous), threads=threads, own_flops=True))
     subpixel = workdir / f"{model.stem}.opt.onnx"
     if optimize_file(model, subpixel):
         rows.append(RowSpec("ort-fp32-opt", "onnx", str(subpixel), threads=threads))
@@ -347,14 +353,21 @@ def random_weight_model(config: str, workdir: Path) -> tuple[Path, Path]:
     return onnx_path, ckpt
 
 
-def run_benchmark(
-    rows: list[RowSpec], sizes: tuple[tuple[int, int], ...], repeats: int, warmup: int, memory: bool,
-    log: Callable[[str], None] = lambda s: None,
-) -> dict:
+def graph_flops(model: str, height: int, width: int) -> float:
+    """FLOPs of one pair through ``model`` at the size the estimator feeds it (padded to its pad_multiple)."""
     import onnx
 
     from .flops import count_flops
 
+    props = {p.key: p.value for p in onnx.load(model, load_external_data=False).metadata_props}
+    m = int(props.get("pad_multiple", "1"))
+    return count_flops(model, -(-height // m) * m, -(-width // m) * m)["total"]
+
+
+def run_benchmark(
+    rows: list[RowSpec], sizes: tuple[tuple[int, int], ...], repeats: int, warmup: int, memory: bool,
+    log: Callable[[str], None] = lambda s: None,
+) -> dict:
     results, matmul = [], []
     for h, w in sizes:
         left, right = bench_pair(w, h)
@@ -376,13 +389,10 @@ def run_benchmark(
         # model's own pad_multiple). The rewrites and int8 compute the same network in another order or precision;
         # counting their own graphs (padded tap convs, zero-padded fused sub-kernels) would credit them with work
         # they add, not with speed.
-        base = next(s.model for s in rows if s.kind == "onnx" and s.model)
-        props = {p.key: p.value for p in onnx.load(base, load_external_data=False).metadata_props}
-        m = int(props.get("pad_multiple", "1"))
-        model_flops = count_flops(base, -(-h // m) * m, -(-w // m) * m)["total"]
+        model_flops = graph_flops(next(s.model for s in rows if s.kind == "onnx" and s.model), h, w)
         for spec in rows:
             stats = {k: summary([s[k] for s in samples[spec.name]]) for k in (*STAGES, "total")}
-            flops = model_flops if spec.kind != "sgbm" else None
+            flops = None if spec.kind == "sgbm" else graph_flops(spec.model, h, w) if spec.own_flops else model_flops
             row = {"size": [h, w], "path": spec.name, "stages_ms": {k: stats[k] for k in STAGES}, "total_ms": stats["total"],
                    "flops": flops, "gflops_per_s": flops / stats["inference"]["median"] / 1e6 if flops else None,
                    "peak_rss_mb": peak_memory_mb(spec, w, h) if memory else None}
@@ -414,6 +424,10 @@ def format_table(report: dict) -> str:
             + f" {s['rectify']['median']:8.1f} {s['preprocess']['median']:7.1f} {s['inference']['median']:9.1f}"
             f" {s['depth']['median']:7.1f} {s['other']['median']:6.1f} {r['speedup_vs_' + base]:6.2f} {fl} {gs} {fr} {mem}"
         )
+    for r in report["results"]:
+        if r["path"] == PREVIOUS_ROW:
+            lines.append(f"{r['size'][0]}x{r['size'][1]}: the model takes {r['speedup_vs_' + base]:.3f}x the previous "
+                         f"model's time per pair ({report['settings']['previous_model']})")
     mm = report["matmul_gflops"]
     lines.append(f"numpy fp32 sgemm {MATMUL_N}^3: {mm['median']:.0f} GFLOP/s median [{mm['min']:.0f}-{mm['max']:.0f}], "
                  f"{report['machine']['cpu']}, {report['machine']['physical_cores']} physical cores")
@@ -441,6 +455,8 @@ _HELP = __doc__.replace("\n    rresm-bench [", "\n\b\n    rresm-bench [").replac
 @click.command(context_settings={"help_option_names": ["-h", "--help"]}, help=_HELP)
 @click.option("--model", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="ONNX model (default: the installed default model, else a random-weight --config graph).")
+@click.option("--previous", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="An earlier ONNX model to time beside --model in the same rounds (row ort-fp32:previous).")
 @click.option("--checkpoint", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="The .pt the model was exported from: enables the torch-fp32 row.")
 @click.option("--int8", "int8", type=click.Path(exists=True, dir_okay=False, path_type=Path), multiple=True,
@@ -456,7 +472,7 @@ _HELP = __doc__.replace("\n    rresm-bench [", "\n\b\n    rresm-bench [").replac
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=Path("benchmark.json"),
               show_default=True)
 @click.option("--probe", nargs=2, hidden=True)
-def main(model, checkpoint, int8, config, sizes, repeats, warmup, threads, no_memory, quick, json_path, probe) -> None:
+def main(model, previous, checkpoint, int8, config, sizes, repeats, warmup, threads, no_memory, quick, json_path, probe) -> None:
     if probe:
         _probe(*probe)
         return
@@ -481,10 +497,11 @@ def main(model, checkpoint, int8, config, sizes, repeats, warmup, threads, no_me
                 _checkout_or_usage_error("no default model is installed: pass --model; the random-weight graph")
                 model, checkpoint = random_weight_model(config, workdir)
                 weights = f"random ({config}, seed 0)"
-        rows = available_rows(model, checkpoint, int8, workdir, threads)
+        rows = available_rows(model, checkpoint, int8, workdir, threads, previous)
         report = {"machine": machine_info(),
                   "settings": {"sizes": [list(s) for s in sizes], "repeats": repeats, "warmup": warmup, "threads": threads,
-                               "baseline": rows[0].name, "model": str(model), "weights": weights}}
+                               "baseline": rows[0].name, "model": str(model), "weights": weights,
+                               "previous_model": str(previous) if previous else None}}
         report.update(run_benchmark(rows, sizes, repeats, warmup, not no_memory, lambda s: click.echo(s, err=True)))
     json_path.write_text(json.dumps(report, indent=2))
     click.echo(format_table(report))
