@@ -85,7 +85,7 @@ class DisparityHead(nn.Module):
         logits = self.head(cost)  # [N, 1, D, h, w]
         if self.mode == "full":
             logits = F.interpolate(logits, size=(self.max_disp, *size), mode="trilinear", align_corners=False)
-        return torch.softmax(logits[:, 0], 1)
+        return channel_softmax(logits[:, 0])
 
     def regress(self, prob: torch.Tensor, size: tuple[int, int],
                 context: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -120,6 +120,13 @@ class DisparityHead(nn.Module):
         return mass.clamp(0.0, 1.0)
 
 
+def channel_softmax(x: torch.Tensor) -> torch.Tensor:
+    """Softmax over axis 1, written out: onnxruntime's Softmax over a non-last axis transposes, and took 10x the
+    time of these elementwise ops and reductions on [1, 48, 256, 320]. The exponents are <= 0: nothing overflows."""
+    e = torch.exp(x - x.amax(1, keepdim=True))
+    return e / e.sum(1, keepdim=True)
+
+
 def window_mass(prob: torch.Tensor, radius: int) -> torch.Tensor:
     """[N, P, h, w] distribution over planes -> [N, 1, h, w]: the largest probability mass in any window of
     2 radius + 1 neighbouring planes.
@@ -152,6 +159,6 @@ def mode_window_expectation(prob: torch.Tensor, values: torch.Tensor, radius: in
     runtimes agree to float precision (a hard ArgMax would jump between the peaks). One division, by at least
     the chosen window's mass: no small denominators.
     """
-    choice = torch.softmax(sharpness * window_sums(prob, radius), 1)  # [N, P, h, w] over window centres
+    choice = channel_softmax(sharpness * window_sums(prob, radius))  # [N, P, h, w] over window centres
     weighted = prob * window_sums(choice, radius)  # [N, P, h, w]: the window is symmetric, its cover the same sum
     return (weighted * values).sum(1, keepdim=True) / weighted.sum(1, keepdim=True)

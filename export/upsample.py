@@ -12,6 +12,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .regression import channel_softmax
+
 FACTOR = 4  # the cost volume's resolution: 1/4
 
 
@@ -44,7 +46,7 @@ class ConvexUpsample(nn.Module):
 
     def forward(self, disparity: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         n, _, h, w = disparity.shape
-        weights = torch.softmax(self.mask(context).view(n, 9, FACTOR * FACTOR, h, w), 1)  # [N, 9, 16, h, w]
+        weights = channel_softmax(self.mask(context).view(n, 9, FACTOR * FACTOR, h, w))  # [N, 9, 16, h, w]
         padded = F.pad(disparity, (1, 1, 1, 1), mode="replicate")  # [N, 1, h + 2, w + 2]
         # Nine shifted views rather than unfold: plain Slice ops in the graph.
         neighbours = torch.cat([padded[:, :, dy:dy + h, dx:dx + w] for dy in range(3) for dx in range(3)], 1)

@@ -53,6 +53,8 @@ def test_operators_and_contract(exported):
     check_graph(graph)
     assert graph.opset_import[0].version == 17
     assert {n.op_type for n in graph.graph.node}.isdisjoint({"Loop", "Scan", "If"})
+    # Softmax over a non-last axis is a transpose on onnxruntime's CPU provider (10x slower): written out instead.
+    assert not [n.name for n in graph.graph.node if n.op_type == "Softmax"]
     inputs = {i.name: i.type.tensor_type for i in graph.graph.input}
     for name in ("left", "right"):
         dims = inputs[name].shape.dim

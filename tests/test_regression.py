@@ -5,7 +5,7 @@ import pytest
 import torch
 from torch import nn
 
-from export.regression import DisparityHead, mode_window_expectation
+from export.regression import DisparityHead, channel_softmax, mode_window_expectation
 
 
 class _Fixed(nn.Module):
@@ -108,6 +108,20 @@ def _window_reference(prob: np.ndarray, values: np.ndarray, radius: int, sharpne
     cover = np.array([sum(choice[j] for j in range(i - radius, i + radius + 1) if 0 <= j < planes)
                       for i in range(planes)])
     return float((prob * cover * values).sum() / (prob * cover).sum())
+
+
+def test_channel_softmax_matches_a_per_pixel_loop_and_never_overflows():
+    rng = np.random.default_rng(4)
+    logits = rng.normal(0, 3, (2, 7, 3, 5))
+    logits[0, 3, 1, 2] = 1000.0  # exp(1000) overflows float64: a softmax written as exp / sum without the max would
+    logits[1, :, 0, 0] = -1000.0  # give inf / inf or 0 / 0 here
+    got = channel_softmax(torch.from_numpy(logits).float()).double().numpy()
+    want = np.empty_like(logits)
+    for n, y, x in np.ndindex(2, 3, 5):
+        z = logits[n, :, y, x] - logits[n, :, y, x].max()
+        want[n, :, y, x] = np.exp(z) / np.exp(z).sum()
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    assert got[0, 3, 1, 2] == 1.0 and np.allclose(got[1, :, 0, 0], 1 / 7)
 
 
 def test_mode_window_matches_the_loop_reference():
