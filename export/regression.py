@@ -122,7 +122,11 @@ class DisparityHead(nn.Module):
 
 def channel_softmax(x: torch.Tensor) -> torch.Tensor:
     """Softmax over axis 1, written out: onnxruntime's Softmax over a non-last axis transposes, and took 10x the
-    time of these elementwise ops and reductions on [1, 48, 256, 320]. The exponents are <= 0: nothing overflows."""
+    time of these elementwise ops and reductions on [1, 48, 256, 320]. The exponents are <= 0: nothing overflows.
+    Half-precision input (training under autocast) is computed in float32, as autocast runs torch.softmax on CUDA:
+    sums of 48 probabilities in bf16 would blur the sub-pixel expectation."""
+    if x.dtype in (torch.float16, torch.bfloat16):
+        x = x.float()
     e = torch.exp(x - x.amax(1, keepdim=True))
     return e / e.sum(1, keepdim=True)
 

@@ -122,6 +122,9 @@ def test_channel_softmax_matches_a_per_pixel_loop_and_never_overflows():
         want[n, :, y, x] = np.exp(z) / np.exp(z).sum()
     np.testing.assert_allclose(got, want, atol=1e-6)
     assert got[0, 3, 1, 2] == 1.0 and np.allclose(got[1, :, 0, 0], 1 / 7)
+    half = channel_softmax(torch.from_numpy(logits).bfloat16())  # autocast's input: computed and returned in float32
+    assert half.dtype == torch.float32
+    np.testing.assert_allclose(half.sum(1).numpy(), 1.0, atol=1e-6)
 
 
 def test_mode_window_matches_the_loop_reference():
