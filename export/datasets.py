@@ -37,8 +37,9 @@ from .synthetic import LOOKS, render_pair
 
 # Synthetic validation scenes come from this seed offset, disjoint from the training scenes of any small seed.
 VALIDATION_SEED_OFFSET = 1_000_003
-# The endoscopic and sutured looks draw their scenes from other seeds, so a mix of looks is a mix of scenes too.
-LOOK_SEED_OFFSETS = {"synthetic": 0, "endoscopic": 2_000_029, "sutured": 3_000_017}
+# The endoscopic, sutured and crowded looks draw their scenes from other seeds, so a mix of looks is a mix of scenes
+# too.
+LOOK_SEED_OFFSETS = {"synthetic": 0, "endoscopic": 2_000_029, "sutured": 3_000_017, "crowded": 4_000_037}
 DEFAULT_SYNTHETIC_SIZE = (256, 512)
 
 
@@ -530,7 +531,7 @@ def _make_source(kind: str, argument: str, crop: tuple[int, int] | None, seed: i
     }
     if kind not in factories:
         raise ValueError(f"unknown data source {kind!r}; expected synthetic, synthetic-val, endoscopic, "
-                         f"endoscopic-val, sutured, sutured-val, {', '.join(factories)}")
+                         f"endoscopic-val, sutured, sutured-val, crowded, crowded-val, {', '.join(factories)}")
     return factories[kind](argument)
 
 
@@ -543,7 +544,8 @@ def build_dataset(spec: str, crop: tuple[int, int] | None = None, seed: int = 0,
     ~3 px), ``synthetic-val:N`` (the same from held-out seeds), ``endoscopic:N[@LO-HI]`` and ``endoscopic-val:N``
     (the same in :data:`export.synthetic.ENDOSCOPIC`'s look, from other scenes), ``sutured:N[@LO-HI]`` and
     ``sutured-val:N`` (:data:`export.synthetic.SUTURED`: the endoscopic look with suture threads, other scenes
-    again), ``folder:PATH``, ``servct:PATH``, ``scared:PATH``, ``scared-video:PATH``. A part may end
+    again), ``crowded:N[@LO-HI]`` and ``crowded-val:N`` (:data:`export.synthetic.CROWDED`: two to five instruments
+    and up to three threads), ``folder:PATH``, ``servct:PATH``, ``scared:PATH``, ``scared-video:PATH``. A part may end
     in ``*K`` to repeat it K times, e.g. ``servct:/data/serv-ct*20`` to weigh a small real set up against a large
     synthetic one. With ``train`` each item is augmented (random ``crop``, flips, photometric), new every epoch;
     otherwise it is only centre-cropped to ``crop`` (if given). Paths must not contain commas.

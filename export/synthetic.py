@@ -209,6 +209,8 @@ class Look:
         sutures: range of the number of suture threads in front of the tissue: thin structures with background
             on both sides, which the tissue and the instruments alone hardly ever show. (0, 0) draws nothing, so
             the looks without sutures render what they rendered before the field existed.
+        instruments: range of the number of instruments a scene draws, overriding ``render_pair``'s 0 to
+            ``max_instruments``; None keeps that (and the looks that leave it render what they did before).
     """
 
     palette: np.ndarray
@@ -234,6 +236,7 @@ class Look:
     blood: float = 0.0
     interlace: float = 0.0
     sutures: tuple[int, int] = (0, 0)
+    instruments: tuple[int, int] | None = None
 
 
 # The look the shipped models were trained on: grain and blotches everywhere, scattered glints.
@@ -246,7 +249,10 @@ ENDOSCOPIC = Look(_ENDO_PALETTE, (0.35, 0.3, 0.25, 0.1, 0.0), (0.2, 0.6), (0.05,
                   (0.2, 0.7), (0.35, 0.65), 0.5, rim=0.2, haze=0.25, blood=0.2, interlace=0.1)
 # The endoscopic look with suture threads crossing the view.
 SUTURED = dataclasses.replace(ENDOSCOPIC, sutures=(1, 6))
-LOOKS = {"textured": TEXTURED, "endoscopic": ENDOSCOPIC, "sutured": SUTURED}
+# The endoscopic look with two to five instruments and up to three threads: many silhouettes and half-occlusions at
+# once, where one or two instruments leave most of a view one continuous surface.
+CROWDED = dataclasses.replace(ENDOSCOPIC, instruments=(2, 5), sutures=(0, 3))
+LOOKS = {"textured": TEXTURED, "endoscopic": ENDOSCOPIC, "sutured": SUTURED, "crowded": CROWDED}
 
 
 def _resize(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -679,7 +685,8 @@ def _make_scene(rng: np.random.Generator, cam: _Camera, depth_range: tuple[float
     if rng.random() < 0.45:
         tissues.append(_make_tissue(rng, cam, grid, centre * rng.uniform(0.55, 0.85), depth_range, light, look,
                                     over=tissues[0]))
-    count = int(rng.integers(0, max_instruments + 1)) if max_instruments > 0 else 0
+    lo, hi = look.instruments if look.instruments is not None else (0, max_instruments)
+    count = int(rng.integers(lo, hi + 1)) if hi > 0 else 0
     shafts = _make_shafts(rng, cam, grid, tissues[0], depth_range, count)
     if look.sutures[1] > 0:
         count = int(rng.integers(*look.sutures, endpoint=True))

@@ -338,14 +338,15 @@ def test_endoscopic_spec_renders_the_endoscopic_look_from_other_scenes():
     assert val.source.scene(0)[0] not in (endo.source.scene(0)[0], plain.source.scene(0)[0])
 
 
-def test_sutured_spec_renders_the_sutured_look_from_scenes_of_its_own():
-    from export.synthetic import SUTURED, render_pair
-    sutured = build_dataset("sutured:2@300-400", crop=(32, 48), seed=1, train=False)
+@pytest.mark.parametrize("kind", ["sutured", "crowded"])
+def test_look_spec_renders_its_look_from_scenes_of_its_own(kind):
+    from export.synthetic import LOOKS, render_pair
+    data = build_dataset(f"{kind}:2@300-400", crop=(32, 48), seed=1, train=False)
     others = [build_dataset(f"{k}:2@300-400", crop=(32, 48), seed=1, train=False).source.scene(1)[0]
-              for k in ("synthetic", "endoscopic")]
-    scene_seed, focal = sutured.source.scene(1)
+              for k in ("synthetic", "endoscopic", "sutured", "crowded") if k != kind]
+    scene_seed, focal = data.source.scene(1)
     assert 300 <= focal <= 400 and scene_seed not in others
-    pair = render_pair(scene_seed, 32, 48, focal, look=SUTURED)
-    np.testing.assert_allclose(sutured[1]["left"].permute(1, 2, 0).numpy(), pair.left / 255.0, atol=1e-6)
-    val = build_dataset("sutured-val:2", crop=(32, 48), seed=1, train=False)
-    assert val.source.scene(0)[0] != sutured.source.scene(0)[0]
+    pair = render_pair(scene_seed, 32, 48, focal, look=LOOKS[kind])
+    np.testing.assert_allclose(data[1]["left"].permute(1, 2, 0).numpy(), pair.left / 255.0, atol=1e-6)
+    val = build_dataset(f"{kind}-val:2", crop=(32, 48), seed=1, train=False)
+    assert val.source.scene(0)[0] != data.source.scene(0)[0]

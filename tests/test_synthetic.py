@@ -41,7 +41,7 @@ def _away_from_edges(disparity: np.ndarray, radius: int = 7) -> np.ndarray:
     rough = np.zeros(disparity.shape, bool)
     rough[:, 1:] |= np.abs(np.diff(disparity, axis=1)) > 0.5
     rough[1:, :] |= np.abs(np.diff(disparity, axis=0)) > 0.5
-    rough[:, 1:-1] |= np.abs(np.diff(disparity, 2, axis=1)) > 0.2  # bilinear error <= 0.2 / 8 px elsewhere
+    rough[:, 1:-1] |= np.abs(np.diff(disparity, 2, axis=1)) > 0.08  # bilinear error <= 0.01 px elsewhere
     near = cv2.dilate(rough.astype(np.uint8), np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)).astype(bool)
     return ~near
 
@@ -170,6 +170,17 @@ def test_sutures_are_thin_threads_in_front_of_the_endoscopic_scene():
             half_width = cv2.distanceTransform(np.pad(nearer, 1).astype(np.uint8), cv2.DIST_L2, 5)[1:-1, 1:-1]
             assert half_width.max() <= focal * 0.6 / sutured.depth_left[nearer].min() + 1.0
     assert changed_any >= len(SEEDS) // 2
+
+
+def test_crowded_scenes_draw_two_to_five_instruments_and_up_to_three_threads():
+    """Instruments are 2.5-5 mm in radius, threads 0.15-0.6 mm: the radius tells which is which."""
+    cam = synthetic._Camera(*SIZE, 517.5, 4.1)
+    counts = set()
+    for seed in range(40):
+        scene = synthetic._make_scene(np.random.default_rng(seed), cam, synthetic.DEPTH_RANGE_MM, 2, synthetic.CROWDED)
+        instruments = sum(s.radius >= 2.5 for s in scene.shafts)
+        counts.add((instruments, len(scene.shafts) - instruments))
+    assert {i for i, _ in counts} == {2, 3, 4, 5} and {t for _, t in counts} == {0, 1, 2, 3}
 
 
 @pytest.mark.parametrize("look, mean, pixels, colour", [
