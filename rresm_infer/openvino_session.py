@@ -27,7 +27,7 @@ import numpy as np
 
 from .errors import InferenceError, ModelError, ProviderError
 from .formats import c_stderr_captured
-from .session import (CONFIDENCE_NAME, INPUT_NAMES, MAX_PAD_MULTIPLE, OUTPUT_NAME, ModelMetadata, NetworkOutput,
+from .session import (CONFIDENCE_NAME, INPUT_NAMES, MAX_PAD_MULTIPLE, OUTPUT_NAME, NetworkOutput, NetworkSession,
                       _check_file, _first_line, check_metadata, check_pair, checked_output, int_metadata)
 
 log = logging.getLogger(__name__)
@@ -58,7 +58,7 @@ def openvino_reason(e: BaseException) -> str:
     return "; ".join(useful)[:300] if useful else _first_line(e)
 
 
-class OpenVINOSession(ModelMetadata):
+class OpenVINOSession(NetworkSession):
     """Loads and checks an RRESM ONNX graph for OpenVINO's CPU plugin; ``run`` is safe to call from many threads.
 
     ``precision``: ``"f32"`` (the default) or ``"bf16"`` (OpenVINO's inference precision hint; refused where the
@@ -128,15 +128,6 @@ class OpenVINOSession(ModelMetadata):
                     self._compiled.popitem(last=False)
                 log.info("%s: compiled for %s on %s", self.path, "x".join(map(str, shape)), self.providers[0])
             return entry
-
-    def warmup(self, height: int, width: int) -> None:
-        """Compile for this (padded) size and run once, so the first real frame does not pay for it."""
-        zeros = np.zeros((1, 3, height, width), dtype=np.float32)
-        self.run(zeros, zeros)
-
-    def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """N x 3 x H x W float32 RGB [0, 1] pair -> N x 1 x H x W float32 disparity."""
-        return self.run_outputs(left, right).disparity
 
     def run_outputs(self, left: np.ndarray, right: np.ndarray) -> NetworkOutput:
         """N x 3 x H x W float32 RGB [0, 1] pair -> the disparity and (where the graph has it) the confidence."""

@@ -153,8 +153,9 @@ def resolve_providers(
     return ProviderPlan(names, options, required)
 
 
-class ModelMetadata:
-    """The graph's metadata (``model_name``, ``model_version``, ...) as a session of either runtime reports it."""
+class NetworkSession:
+    """What a session of either runtime offers the estimator: the graph's metadata (``model_name``,
+    ``model_version``, ...), ``run_outputs`` (each runtime's own) and ``run`` and ``warmup`` in its terms."""
 
     metadata: Mapping[str, str]
 
@@ -166,8 +167,23 @@ class ModelMetadata:
     def model_version(self) -> str | None:
         return self.metadata.get("model_version")
 
+    def run_outputs(self, left: np.ndarray, right: np.ndarray) -> NetworkOutput:
+        """N x 3 x H x W float32 RGB [0, 1] pair -> the disparity and (where the graph has it) the confidence."""
+        raise NotImplementedError
 
-class StereoSession(ModelMetadata):
+    def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """N x 3 x H x W float32 RGB [0, 1] pair -> N x 1 x H x W float32 disparity."""
+        return self.run_outputs(left, right).disparity
+
+    def warmup(self, height: int, width: int) -> None:
+        """One run at this (padded) network size, so the first real frame does not pay for allocation, cuDNN's
+        algorithm search, a TensorRT engine build or OpenVINO's compilation at that shape. Without it the first
+        ``run`` pays instead."""
+        zeros = np.zeros((1, 3, height, width), dtype=np.float32)
+        self.run(zeros, zeros)
+
+
+class StereoSession(NetworkSession):
     """Loads and checks an RRESM ONNX graph; ``run`` is safe to call from many threads at once.
 
     ``io_binding`` (default: on when the session runs on CUDA or TensorRT) runs through an onnxruntime IOBinding:
@@ -258,16 +274,6 @@ class StereoSession(ModelMetadata):
         if self.has_confidence:
             _check_arg(outputs[CONFIDENCE_NAME], channels=1, path=self.path)
         self._outputs = [OUTPUT_NAME, CONFIDENCE_NAME] if self.has_confidence else [OUTPUT_NAME]
-
-    def warmup(self, height: int, width: int) -> None:
-        """One run at this (padded) network size, so the first real frame does not pay for allocation, cuDNN's
-        algorithm search or a TensorRT engine build at that shape. Without it the first ``run`` pays instead."""
-        zeros = np.zeros((1, 3, height, width), dtype=np.float32)
-        self.run(zeros, zeros)
-
-    def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """N x 3 x H x W float32 RGB [0, 1] pair -> N x 1 x H x W float32 disparity."""
-        return self.run_outputs(left, right).disparity
 
     def run_outputs(self, left: np.ndarray, right: np.ndarray) -> NetworkOutput:
         """N x 3 x H x W float32 RGB [0, 1] pair -> the disparity and (where the graph has it) the confidence."""
