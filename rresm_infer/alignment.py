@@ -24,6 +24,15 @@ camera 1's. A calibration that fits the views far better that way round (rows th
 says the views are swapped. Where the two cameras' models differ too little to move the rows (identical cameras,
 rectified inputs, SCARED dataset 1, whose swap changes |dy| by 0.01 px) the two orders measure the same and this
 says nothing; without a calibration it is not measured.
+
+Row re-alignment: within the threshold the rows still disagree by tenths of a pixel (Middlebury Motorcycle Q 0.3 px,
+KITTI 2015 000005 a tilt of 0.3 px, a good SCARED calibration ~0.4 px), and the refinement's block match at the end
+of the graph is as sensitive to that as a classical matcher: from the ground truth itself it leaves 9.5 % of
+Motorcycle's pixels over 1 px off, 4.5 % with the right view moved 0.25 px down. :func:`fit_rows` fits the
+vertical offset of matched features as a plane in the image, dy = offset + tilt * x + stretch * y (a constant
+offset, a rotation about the optical axis, a vertical scale), keeping only the terms that every part of the image
+agrees on, and :func:`realign_rows` resamples the right view so that its rows meet the left's. Only the right view
+moves, and only vertically, so disparities and depth stay on the left's grid (docs/accuracy.md has the numbers).
 """
 from __future__ import annotations
 
@@ -45,6 +54,24 @@ _BORDER_PX = 7  # keep corners this far from the invalid (black) border, whose e
 _LK_WINDOW = (15, 15)
 _LK_LEVELS = 3  # 15 px window over 3 pyramid levels follows disparities up to ~100 scaled px
 _LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
+# The row fit's tracking: finer than the verdict's (tenths of a pixel matter), at up to ROW_FIT_MAX_WIDTH and
+# with a deeper pyramid, which follows the larger disparities of the finer copy.
+ROW_FIT_MAX_WIDTH = 1280
+_ROW_FIT_CORNERS = 400
+_ROW_FIT_CORNER_WIDTH = 640
+_ROW_FIT_LEVELS = 5
+_ROW_FIT_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+_ROW_FIT_FORWARD_BACKWARD_PX = 0.25
+# Re-aligned only where the fitted plane reaches this somewhere in the image: pairs rectified exactly (rendered
+# ones) fit 0.00-0.03 px, tracking noise.
+MIN_ROW_CORRECTION_PX = 0.1
+# A term of the plane (offset, tilt, stretch) is kept only where the tracks in every part of the image agree on
+# it: its standard error, jackknifed over a _TILES x _TILES grid of image tiles (left out one at a time, so that
+# errors clustered in a region count as one), is at most 1 / MIN_TERM_T of it. Tracks on rendered endoscopic pairs
+# (rows exact) scatter with heavy, clustered tails (moving highlights, smooth tissue) that a plain fit tilts to:
+# their terms reached t 2.7 at most over 40 pairs; real misalignments 3.1-24 (docs/accuracy.md).
+_TILES = 4
+MIN_TERM_T = 3.0
 # Swapped: over this share of the tracks move the wrong way by more than the tracking noise. A real pair has a few
 # wrong-way tracks at most (repeated texture, specular highlights); a swapped one has nearly all of them.
 SWAPPED_FRACTION = 0.6
@@ -206,6 +233,40 @@ def _grey(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return grey if grey.shape[::-1] == size else cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
 
 
+def _scaled_greys(
+    left: np.ndarray, right: np.ndarray, valid: np.ndarray | None, max_width: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]]:
+    """(grey left, grey right, corner mask, (width, height)) at most ``max_width`` wide; the mask keeps corners
+    _BORDER_PX from anything ``valid`` leaves out."""
+    h, w = left.shape[:2]
+    scale = min(1.0, max_width / w)
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    mask = np.full(size[::-1], 255, np.uint8) if valid is None else valid.astype(np.uint8) * 255
+    if mask.shape[::-1] != size:
+        mask = cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST)
+    mask = cv2.erode(mask, np.ones((2 * _BORDER_PX + 1,) * 2, np.uint8), borderValue=0)
+    return _grey(left, size), _grey(right, size), mask, size
+
+
+def _tracked(
+    grey_l: np.ndarray, grey_r: np.ndarray, start: np.ndarray, levels: int, criteria: tuple, forward_backward_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(start, ahead) N x 2 of the corners tracked into the right view and back to within ``forward_backward_px``."""
+    ahead, ok_ahead, _ = cv2.calcOpticalFlowPyrLK(
+        grey_l, grey_r, start, None, winSize=_LK_WINDOW, maxLevel=levels, criteria=criteria
+    )
+    back, ok_back, _ = cv2.calcOpticalFlowPyrLK(
+        grey_r, grey_l, ahead, None, winSize=_LK_WINDOW, maxLevel=levels, criteria=criteria
+    )
+    start, ahead, back = (p.reshape(-1, 2) for p in (start, ahead, back))
+    kept = (
+        (ok_ahead.ravel() == 1)
+        & (ok_back.ravel() == 1)
+        & (np.linalg.norm(back - start, axis=1) < forward_backward_px)
+    )
+    return start[kept], ahead[kept]
+
+
 def check_alignment(
     left: np.ndarray,
     right: np.ndarray,
@@ -222,40 +283,22 @@ def check_alignment(
     way round (``other_order_abs_dy_px``), which tells swapped raw views where the two cameras' models differ.
     """
     h, w = left.shape[:2]
-    scale = min(1.0, max_width / w)
-    size = (max(1, round(w * scale)), max(1, round(h * scale)))
-    grey_l, grey_r = _grey(left, size), _grey(right, size)
-    mask = np.full(size[::-1], 255, np.uint8) if valid is None else valid.astype(np.uint8) * 255
-    if mask.shape[::-1] != size:
-        mask = cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST)
-    mask = cv2.erode(mask, np.ones((2 * _BORDER_PX + 1,) * 2, np.uint8), borderValue=0)
-
-    none = AlignmentCheck(None, None, 0, threshold_px, min_matches)
+    grey_l, grey_r, mask, size = _scaled_greys(left, right, valid, max_width)
+    scale = size[0] / w
     start = cv2.goodFeaturesToTrack(grey_l, _MAX_CORNERS, qualityLevel=0.01, minDistance=8, mask=mask, blockSize=7)
     if start is None or len(start) < min_matches:
-        return none
-    ahead, ok_ahead, _ = cv2.calcOpticalFlowPyrLK(
-        grey_l, grey_r, start, None, winSize=_LK_WINDOW, maxLevel=_LK_LEVELS, criteria=_LK_CRITERIA
-    )
-    back, ok_back, _ = cv2.calcOpticalFlowPyrLK(
-        grey_r, grey_l, ahead, None, winSize=_LK_WINDOW, maxLevel=_LK_LEVELS, criteria=_LK_CRITERIA
-    )
-    start, ahead, back = (p.reshape(-1, 2) for p in (start, ahead, back))
-    kept = (
-        (ok_ahead.ravel() == 1)
-        & (ok_back.ravel() == 1)
-        & (np.linalg.norm(back - start, axis=1) < _FORWARD_BACKWARD_PX)
-    )
-    matches = int(kept.sum())
+        return AlignmentCheck(None, None, 0, threshold_px, min_matches)
+    start, ahead = _tracked(grey_l, grey_r, start, _LK_LEVELS, _LK_CRITERIA, _FORWARD_BACKWARD_PX)
+    matches = len(start)
     if matches < min_matches:
         return AlignmentCheck(None, None, matches, threshold_px, min_matches)
-    dx = (start[kept, 0] - ahead[kept, 0]) / scale
-    dy = (start[kept, 1] - ahead[kept, 1]) / scale
+    dx = (start[:, 0] - ahead[:, 0]) / scale
+    dy = (start[:, 1] - ahead[:, 1]) / scale
     other_dy = other_dx = None
-    if rectifier is not None and matches > 0:
+    if rectifier is not None:
         # Pixel centres of the scaled copy back to input pixels, per axis (the sizes were rounded).
         to_input = np.array([w / size[0], h / size[1]])
-        left_px, right_px = ((p[kept] + 0.5) * to_input - 0.5 for p in (start, ahead))
+        left_px, right_px = ((p + 0.5) * to_input - 0.5 for p in (start, ahead))
         other_dy, other_dx = other_order_residuals(left_px, right_px, rectifier)
     return AlignmentCheck(
         float(np.median(np.abs(dy))), float(np.median(dy)), matches, threshold_px, min_matches,
@@ -265,6 +308,143 @@ def check_alignment(
         other_order_abs_dy_px=other_dy,
         other_order_dx_px=other_dx,
     )
+
+
+@dataclass(frozen=True)
+class RowFit:
+    """How far the right view's rows lie above the left's, as a plane over the image in input pixels:
+    dy(x, y) = offset_px + tilt_px * (x - w/2) / w + stretch_px * (y - h/2) / h, with dy = y_left - y_right of a
+    matched feature (:func:`fit_rows`)."""
+
+    offset_px: float  # at the image centre
+    tilt_px: float  # change across the width: a rotation about the optical axis
+    stretch_px: float  # change down the height: a vertical scale
+    width: int
+    height: int
+    inliers: int
+    residual_px: float  # robust spread (1.4826 x median absolute deviation) of the inliers about the plane
+
+    def at(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray | float:
+        return (self.offset_px + self.tilt_px * (x - self.width / 2) / self.width
+                + self.stretch_px * (y - self.height / 2) / self.height)
+
+    @property
+    def largest_px(self) -> float:
+        """The largest |dy| the plane reaches in the image (at a corner: it is a plane)."""
+        return float(max(abs(self.at(x, y)) for x in (0, self.width) for y in (0, self.height)))
+
+    def corrects(self, threshold_px: float = DEFAULT_THRESHOLD_PX) -> bool:
+        """Whether :func:`realign_rows` should move the right view: the plane reaches MIN_ROW_CORRECTION_PX, and
+        stays within ``threshold_px`` everywhere. Beyond that the calibration does not fit the images, which moving
+        rows would hide without making depth right."""
+        return MIN_ROW_CORRECTION_PX <= self.largest_px <= threshold_px
+
+    def as_dict(self) -> dict[str, float | int]:
+        return {"offset_px": _rounded(self.offset_px), "tilt_px": _rounded(self.tilt_px),
+                "stretch_px": _rounded(self.stretch_px), "inliers": self.inliers,
+                "residual_px": _rounded(self.residual_px), "largest_px": _rounded(self.largest_px)}
+
+
+def fit_rows(
+    left: np.ndarray,
+    right: np.ndarray,
+    valid: np.ndarray | None = None,
+    *,
+    min_matches: int = DEFAULT_MIN_MATCHES,
+    max_width: int = ROW_FIT_MAX_WIDTH,
+) -> RowFit | None:
+    """The vertical offsets of a rectified uint8 pair (:class:`RowFit`): a plane fitted robustly to features
+    tracked from the left view into the right, refitted with only the terms the image's tiles agree on
+    (MIN_TERM_T); all three zero where none is. None with fewer than ``min_matches`` tracks left: too little
+    texture to tell."""
+    h, w = left.shape[:2]
+    grey_l, grey_r, mask, size = _scaled_greys(left, right, valid, max_width)
+    to_input = w / size[0]
+    # Corners from a copy at most _ROW_FIT_CORNER_WIDTH wide (the detector is the costliest step at full size);
+    # LK then tracks them from there at the finer size.
+    corner_size = (min(size[0], _ROW_FIT_CORNER_WIDTH), round(size[1] * min(size[0], _ROW_FIT_CORNER_WIDTH) / size[0]))
+    to_fine = size[0] / corner_size[0]
+    coarse = cv2.resize(grey_l, corner_size, interpolation=cv2.INTER_AREA) if to_fine > 1 else grey_l
+    coarse_mask = cv2.resize(mask, corner_size, interpolation=cv2.INTER_NEAREST) if to_fine > 1 else mask
+    start = cv2.goodFeaturesToTrack(coarse, _ROW_FIT_CORNERS, qualityLevel=0.01,
+                                    minDistance=max(8, corner_size[0] // 60), mask=coarse_mask, blockSize=7)
+    if start is None or len(start) < min_matches:
+        return None
+    start = ((start + 0.5) * to_fine - 0.5).astype(np.float32)
+    start, ahead = _tracked(grey_l, grey_r, start, _ROW_FIT_LEVELS, _ROW_FIT_CRITERIA, _ROW_FIT_FORWARD_BACKWARD_PX)
+    if len(start) < min_matches:
+        return None
+    x, y = ((start + 0.5) * to_input - 0.5).T  # input pixels
+    dy = (start[:, 1] - ahead[:, 1]) * to_input
+    design = np.column_stack([np.ones_like(x), (x - w / 2) / w, (y - h / 2) / h])
+    plane = _robust_fit(design, dy, min_matches)
+    if plane is None:
+        return None
+    full, spread, inliers = plane
+    tile = (np.minimum((design[:, 1] + 0.5) * _TILES, _TILES - 1).astype(int) * _TILES
+            + np.minimum((design[:, 2] + 0.5) * _TILES, _TILES - 1).astype(int))
+    kept = np.abs(full) >= MIN_TERM_T * _jackknife_error(design, dy, tile, min_matches)
+    coefficients = np.zeros(3)
+    if kept.any():
+        coefficients[kept] = np.linalg.lstsq(design[inliers][:, kept], dy[inliers], rcond=None)[0]
+    offset, tilt, stretch = (float(c) for c in coefficients)
+    return RowFit(offset, tilt, stretch, w, h, int(inliers.sum()), spread)
+
+
+def _jackknife_error(design: np.ndarray, dy: np.ndarray, tile: np.ndarray, min_matches: int) -> np.ndarray:
+    """Standard error of each coefficient of the robust fit, jackknifed over the tiles: the fit repeated with each
+    tile's tracks left out (infinite where fewer than two such fits exist)."""
+    left_out = [fit[0] for t in np.unique(tile)
+                if (fit := _robust_fit(design[tile != t], dy[tile != t], min_matches)) is not None]
+    if len(left_out) < 2:
+        return np.full(design.shape[1], np.inf)
+    c = np.array(left_out)
+    g = len(c)
+    return np.sqrt((g - 1) / g * ((c - c.mean(0)) ** 2).sum(0))
+
+
+def _robust_fit(design: np.ndarray, dy: np.ndarray, min_matches: int) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """(coefficients, robust spread, inlier mask) of dy ~ design by least squares, tracks off the fit by more than
+    three robust spreads (and 0.05 px) dropped and the fit redone, four times; None where fewer than
+    ``min_matches`` tracks are left."""
+    inliers = np.ones(len(dy), bool)
+    for _ in range(4):
+        if inliers.sum() < min_matches:
+            return None
+        coefficients = np.linalg.lstsq(design[inliers], dy[inliers], rcond=None)[0]
+        residual = dy - design @ coefficients
+        spread = 1.4826 * float(np.median(np.abs(residual[inliers])))
+        inliers = np.abs(residual) < max(3.0 * spread, 0.05)
+    if inliers.sum() < min_matches:
+        return None
+    return coefficients, spread, inliers
+
+
+def aligned_right(
+    left: np.ndarray, right: np.ndarray, valid: np.ndarray | None = None, *, threshold_px: float = DEFAULT_THRESHOLD_PX
+) -> tuple[RowFit | None, np.ndarray]:
+    """(the rows' fit or None, the right view re-aligned where the fit :meth:`~RowFit.corrects`, else as given):
+    what the estimator runs before the network, and ``rresm-eval`` before SGBM too, so that the two matchers see
+    the same pair."""
+    fit = fit_rows(left, right, valid)
+    if fit is None or not fit.corrects(threshold_px):
+        return fit, right
+    return fit, realign_rows(right, fit)
+
+
+def realign_rows(right: np.ndarray, fit: RowFit) -> np.ndarray:
+    """The right view resampled (bicubic, replicated border) so that each row y reads the right view at
+    y - dy(x, y): its features meet their left-view rows. Columns stay where they are.
+
+    OpenCV's bicubic kernel (a = -0.75) misplaces a sub-pixel shift by up to 0.05 px, under the fit's own spread; a
+    kernel exact to that (Keys, a = -0.5, written in numpy) scored the same on the four real frames at 2-4x the time,
+    and bilinear (exact, but it blurs half-pixel shifts) lost 0.03 px on KITTI."""
+    w, h = fit.width, fit.height
+    # Inverse map, output -> source: x_src = x, y_src = y - (offset + tilt (x - w/2) / w + stretch (y - h/2) / h).
+    m = np.array([[1.0, 0.0, 0.0],
+                  [-fit.tilt_px / w, 1.0 - fit.stretch_px / h, -fit.offset_px + fit.tilt_px / 2 + fit.stretch_px / 2]])
+    return cv2.warpAffine(right, m, (w, h), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
 
 
 def other_order_residuals(

@@ -246,6 +246,9 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
 @click.option("--ply", is_flag=True, help="Also write a coloured point cloud (.ply, mm).")
 @click.option("--no-alignment-check", is_flag=True,
               help="Skip the check that the rectified rows line up (it warns when the calibration does not fit).")
+@click.option("--no-align-rows", is_flag=True,
+              help="Leave the rectified rows as they are: by default a residual vertical offset (0.1-2 px, fitted "
+                   "over matched features) is removed by resampling the right view.")
 @click.option("--stacked", type=click.Choice(["vertical", "horizontal"]),
               help="LEFT is one video with both views per frame (vertical: left on top, as SCARED rgb.mp4).")
 @click.option("--max-pixels", type=int, default=DEFAULT_MAX_PIXELS, show_default=True,
@@ -263,7 +266,7 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
                    "(at most 1.5x) so that they reach it: slower, more exact on small disparities (70 was "
                    "measured, docs/accuracy.md).  [default: off]")
 def main(left, right, calib, output, model, provider, alpha, scale, focal_px, baseline_mm, doffs_px, as_json,
-         save_rectified, ply, no_alignment_check, stacked, max_pixels, min_confidence, min_network_side,
+         save_rectified, ply, no_alignment_check, no_align_rows, stacked, max_pixels, min_confidence, min_network_side,
          target_disparity) -> None:
     """Depth in millimetres from a stereo endoscope pair: LEFT RIGHT images, folders of images, or videos.
 
@@ -288,7 +291,7 @@ def main(left, right, calib, output, model, provider, alpha, scale, focal_px, ba
     estimator = DepthEstimator(
         model=model, calibration=calib, providers=provider, alpha=alpha, scale=scale,
         focal_px=focal_px, baseline_mm=baseline_mm, doffs_px=doffs_px, alignment_check=not no_alignment_check,
-        max_pixels=max_pixels,
+        align_rows=not no_align_rows, max_pixels=max_pixels,
         min_confidence=DEFAULT_MIN_CONFIDENCE if min_confidence is None else min_confidence,
         min_network_side=min_network_side, target_disparity=target_disparity,
     )

@@ -21,7 +21,7 @@ from typing import Mapping
 import cv2
 import numpy as np
 
-from .alignment import AlignmentCheck, check_alignment, identical_views_warning
+from .alignment import AlignmentCheck, RowFit, aligned_right, check_alignment, identical_views_warning
 from .calibration import RectifiedCalibration, StereoCalibration, doffs_problem, geometry_problem, read_calibration
 from .depth import depth_and_valid, image_evidence, points_from_disparity, q_matrix, valid_disparity
 from .errors import CalibrationError, ImageError, InferenceError
@@ -87,13 +87,15 @@ class StereoResult:
     focal_px: float | None  # depth = focal_px * baseline_mm / (disparity + doffs_px)
     baseline_mm: float | None
     providers: tuple[str, ...]
-    timings: Mapping[str, float]  # ms per stage: rectify, alignment (when checked), preprocess, inference, depth
+    timings: Mapping[str, float]  # ms per stage: rectify, alignment and rows (when on), preprocess, inference, depth
     warnings: tuple[str, ...]
     color_order: str = "BGR"
     alignment: AlignmentCheck | None = None  # None when the estimator was built with alignment_check=False
     confidence: np.ndarray | None = None  # float32 in [0, 1] like disparity; None from a graph without that output
     network_size: tuple[int, int] | None = None  # (width, height) the network ran at, after scale and enlarging
     doffs_px: float = 0.0  # x-difference of the rectified principal points (Middlebury's doffs); 0 once rectified
+    rows: RowFit | None = None  # the rows' fitted vertical offset; None with align_rows=False or too few features
+    rows_realigned: bool = False  # whether rectified_right (what the network saw) was resampled by ``rows``
     _rectifier: StereoRectifier | None = field(default=None, repr=False)
 
     def depth_original(self) -> np.ndarray | None:
@@ -135,6 +137,7 @@ class DepthEstimator:
         focal_px, baseline_mm, doffs_px: the geometry of rectified inputs without a calibration (below).
         intra_op_threads: onnxruntime's (or OpenVINO's) thread count; None: its own choice.
         alignment_check: measure the rectified rows' vertical misalignment and warn when it is large (below).
+        align_rows: fit the rows' residual vertical offset and resample the right view to remove it (below).
         trt_fp16_enable, trt_engine_cache_path, io_binding: GPU options (below).
         max_pixels: the largest view (width x height) accepted, read from the file header before decoding.
         min_confidence: ``valid`` also needs the network's confidence at least this (below).
@@ -143,6 +146,15 @@ class DepthEstimator:
 
     ``alignment_check`` (default on, a few ms per pair) measures the vertical misalignment of the rectified pair
     and adds a warning to the result (and the log) when the rows disagree: the calibration does not fit the images.
+
+    ``align_rows`` (default on; 30 ms per pair at 640 x 512, 52 ms at 1280 x 1024 on two cores): even a calibration
+    that fits leaves the rows tenths of a pixel apart (SCARED d1k1: 0.33 px), and the graph's last stages, block
+    matches, lose accuracy to that (Motorcycle Q, 0.3 px: EPE 2.28 -> 2.13 px once removed; docs/accuracy.md).
+    Features tracked between the views give the offset as a plane over the image (``alignment.fit_rows``); where it
+    reaches 0.1 px and stays within the alignment threshold (2 px; beyond, the calibration does not fit and the
+    warning stands) the right view is resampled vertically before the network. Disparities stay on the left's grid.
+    ``result.rows`` holds the fit, ``result.rows_realigned`` whether it was applied (also an INFO log line), and
+    ``result.rectified_right`` is the view the network saw.
 
     Rectified inputs: ``focal_px`` and ``baseline_mm`` (and ``doffs_px``, default 0, the x-difference cx1 - cx0 of
     the principal points) give depth = f * B / (d + doffs); so does a Middlebury ``calib.txt`` as ``calibration``.
@@ -197,6 +209,7 @@ class DepthEstimator:
         doffs_px: float | None = None,
         intra_op_threads: int | None = None,
         alignment_check: bool = True,
+        align_rows: bool = True,
         trt_fp16_enable: bool = True,
         trt_engine_cache_path: str | Path | None = None,
         io_binding: bool | None = None,
@@ -217,6 +230,7 @@ class DepthEstimator:
         self.target_disparity = None if target_disparity is None else float(target_disparity)
         self.max_pixels = check_max_pixels(max_pixels)  # per view; see rresm_infer.images
         self.alignment_check = bool(alignment_check)
+        self.align_rows = bool(align_rows)
         self.color_order = check_color_order(color_order)
         if not (0 < scale <= 1):
             raise ValueError(f"scale must be in (0, 1], got {scale}")
@@ -316,6 +330,8 @@ class DepthEstimator:
             with _timed(timings, "alignment"):
                 alignment = check_alignment(left_r, right_r, content, rectifier=rect)
             warnings += alignment.warnings()
+        rows, aligned = self._realigned(left_r, right_r, content, timings)
+        realigned, right_r = aligned is not right_r, aligned
         raw = self._run_at(left_r, right_r, net_size, timings)
         if self.target_disparity is not None:
             raw, net_size = self._second_pass(left_r, right_r, raw, net_size, timings)
@@ -351,8 +367,22 @@ class DepthEstimator:
             confidence=_frozen(confidence),
             network_size=net_size,
             doffs_px=doffs,
+            rows=rows,
+            rows_realigned=realigned,
             _rectifier=rect,
         )
+
+    def _realigned(self, left: np.ndarray, right: np.ndarray, content: np.ndarray,
+                   timings: dict[str, float]) -> tuple[RowFit | None, np.ndarray]:
+        """(the rows' fit or None, the right view with its rows moved onto the left's where the fit says so)."""
+        if not self.align_rows:
+            return None, right
+        with _timed(timings, "rows"):
+            rows, realigned = aligned_right(left, right, content)
+        if realigned is not right:
+            log.info("rows re-aligned: the right view moved %+.2f px at the centre (tilt %+.2f, stretch %+.2f px "
+                     "across the image; %d features)", rows.offset_px, rows.tilt_px, rows.stretch_px, rows.inliers)
+        return rows, realigned
 
     def _load(self, left: ImageSource, right: ImageSource) -> tuple[np.ndarray, np.ndarray]:
         """Both views decoded in the estimator's colour order, checked against each other and the calibration."""

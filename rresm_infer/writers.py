@@ -200,4 +200,5 @@ def summary(result: StereoResult) -> dict:
         "providers": list(result.providers),
         "warnings": list(result.warnings),
         "alignment": None if result.alignment is None else result.alignment.as_dict(),
+        "rows": None if result.rows is None else {**result.rows.as_dict(), "realigned": result.rows_realigned},
     }

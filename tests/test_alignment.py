@@ -9,7 +9,8 @@ import pytest
 from click.testing import CliRunner
 
 from rresm_infer import DepthEstimator
-from rresm_infer.alignment import DEFAULT_THRESHOLD_PX, check_alignment
+from rresm_infer.alignment import (DEFAULT_THRESHOLD_PX, MIN_ROW_CORRECTION_PX, RowFit, aligned_right, check_alignment,
+                                  fit_rows, realign_rows)
 from rresm_infer.cli import main
 
 D5K1 = "scared_d5k1_toolkit_depth"
@@ -131,3 +132,124 @@ def test_cost_is_a_few_milliseconds(shared_data):
         check_alignment(left, right, valid)
         times.append(time.perf_counter() - t)
     assert min(times) < 0.025
+
+
+# Row re-alignment: the fitted plane of vertical offsets, the resampling, and where the estimator and rresm-eval use it.
+
+def planar(x, y, w, h, offset, tilt, stretch):
+    return offset + tilt * (x - w / 2) / w + stretch * (y - h / 2) / h
+
+
+def right_view(left, dx, offset=0.0, tilt=0.0, stretch=0.0):
+    """The right view of ``left`` with disparity ``dx`` and rows that lie dy(x, y) (the plane) above the left's:
+    a left feature at (x, y) is at (x - dx, y - dy) in it. dy is evaluated at the right view's pixel, which differs
+    from the left's by under 0.01 px for these planes."""
+    h, w = left.shape[:2]
+    x, y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    map_y = y + planar(x + dx, y, w, h, offset, tilt, stretch)
+    return cv2.remap(left, x + dx, map_y.astype(np.float32), cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+
+
+def test_row_fit_recovers_a_known_plane():
+    left = texture(480, 640, seed=4)
+    fit = fit_rows(left, right_view(left, 12, offset=0.4, tilt=0.3, stretch=-0.2))
+    assert fit is not None and fit.inliers >= 100
+    assert fit.offset_px == pytest.approx(0.4, abs=0.03)
+    assert fit.tilt_px == pytest.approx(0.3, abs=0.06) and fit.stretch_px == pytest.approx(-0.2, abs=0.06)
+    assert fit.largest_px == pytest.approx(0.4 + 0.15 + 0.1, abs=0.06) and fit.corrects()
+
+
+def test_realigned_rows_meet_the_left():
+    left = texture(480, 640, seed=5)
+    right = right_view(left, 12, offset=-0.6, tilt=0.2)
+    fit, aligned = aligned_right(left, right)
+    assert aligned is not right and fit.offset_px == pytest.approx(-0.6, abs=0.03)
+    again = fit_rows(left, aligned)
+    assert again.largest_px < 0.06 and not again.corrects()
+
+
+def test_realign_rows_resamples_a_ramp():
+    """On a ramp that rises 1 level a row each output row must read y - dy(x, y): OpenCV's bicubic kernel
+    (a = -0.75) is off a linear ramp by at most 0.048 px (measured over shifts 0-1 px in steps of 0.05), so 0.06
+    levels; a wrong sign or term in the map is off by 0.3 px or more."""
+    h, w = 64, 96
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    ramp = (y + 0.25 * x).astype(np.float32)
+    fit = RowFit(offset_px=0.3, tilt_px=0.5, stretch_px=-0.4, width=w, height=h, inliers=100, residual_px=0.0)
+    out = realign_rows(ramp, fit)
+    expected = y - planar(x, y, w, h, 0.3, 0.5, -0.4) + 0.25 * x
+    inner = (slice(3, -3), slice(3, -3))  # the replicated border bends the ramp
+    np.testing.assert_allclose(out[inner], expected[inner], atol=0.06)
+
+
+def test_exact_rows_and_misfits_are_left_alone():
+    left = texture(480, 640, seed=6)
+    exact = shifted(left, -12, 0)
+    fit, aligned = aligned_right(left, exact)
+    assert fit.largest_px < MIN_ROW_CORRECTION_PX and aligned is exact
+    far = shifted(left, -12, 3.0)  # beyond the 2 px threshold: the calibration does not fit, nothing is hidden
+    fit, aligned = aligned_right(left, far)
+    assert fit.offset_px == pytest.approx(-3.0, abs=0.05) and aligned is far
+    assert fit_rows(np.full((48, 64), 128, np.uint8), np.full((48, 64), 128, np.uint8)) is None
+
+
+def test_estimator_realigns_and_says_so(model_factory, caplog):
+    """The toy graph returns 100 x the right view's red channel, so the disparity shows which right view ran."""
+    grey = texture(256, 320, seed=7)
+    left = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
+    right = cv2.cvtColor(right_view(grey, 10, offset=0.5), cv2.COLOR_GRAY2BGR)
+    model = model_factory(b=100.0)
+    caplog.set_level(logging.INFO, logger="rresm_infer")
+    r = DepthEstimator(model, min_network_side=0).predict(left, right)
+    assert r.rows_realigned and r.rows.offset_px == pytest.approx(0.5, abs=0.03) and "rows" in r.timings
+    np.testing.assert_array_equal(r.rectified_right, realign_rows(right, r.rows))
+    np.testing.assert_allclose(r.disparity, r.rectified_right[..., 2] * (100.0 / 255.0), atol=1e-3)
+    assert any("rows re-aligned" in rec.getMessage() for rec in caplog.records)
+    off = DepthEstimator(model, min_network_side=0, align_rows=False).predict(left, right)
+    assert off.rows is None and not off.rows_realigned and "rows" not in off.timings
+    np.testing.assert_array_equal(off.rectified_right, right)
+
+
+def test_cli_json_reports_the_rows(model_factory, tmp_path):
+    grey = texture(256, 320, seed=8)
+    cv2.imwrite(str(tmp_path / "l.png"), grey)
+    cv2.imwrite(str(tmp_path / "r.png"), right_view(grey, 10, offset=-0.4))
+    args = [str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", str(model_factory(c=10.0)), "--json",
+            "--focal-px", "500", "--baseline-mm", "5"]
+    res = CliRunner().invoke(main, args + ["-o", str(tmp_path / "a")])
+    assert res.exit_code == 0, res.output
+    (pair,) = json.loads(res.stdout)["pairs"]
+    assert pair["rows"]["realigned"] is True and pair["rows"]["offset_px"] == pytest.approx(-0.4, abs=0.03)
+    res = CliRunner().invoke(main, args + ["-o", str(tmp_path / "b"), "--no-align-rows"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["pairs"][0]["rows"] is None
+
+
+def test_eval_gives_sgbm_the_same_realigned_pair():
+    from rresm_infer.depth import image_evidence
+    from rresm_infer.evaluation.baseline import SGBMConfig, sgbm_disparity
+    from rresm_infer.evaluation.evaluate import sgbm_predictors
+
+    left = cv2.cvtColor(texture(240, 320, seed=9), cv2.COLOR_GRAY2RGB)
+    right = right_view(left, 8, offset=0.7)
+    config = SGBMConfig(num_disparities=32)
+    np.testing.assert_array_equal(sgbm_predictors(config)["sgbm_raw"](left, right),
+                                  sgbm_disparity(left, aligned_right(left, right, image_evidence(left))[1], config))
+    assert not np.array_equal(aligned_right(left, right)[1], right)  # the pair was re-aligned
+    np.testing.assert_array_equal(sgbm_predictors(config, align_rows=False)["sgbm_raw"](left, right),
+                                  sgbm_disparity(left, right, config))
+
+
+def test_motorcycle_rows_and_what_realigning_them_gives_sgbm(shared_data):
+    """Middlebury Motorcycle Q's right view lies ~0.3 px high (the model's EPE was lowest with it moved down by
+    0.25-0.5 px, docs/accuracy.md); re-aligned, SGBM's EPE against the GT falls (1.53 -> 1.47 px measured)."""
+    from rresm_infer.evaluation.baseline import SGBMConfig, sgbm_with_confidence
+    from rresm_infer.evaluation.evaluate import load_sample, select_pairs
+    from rresm_infer.evaluation.metrics import disparity_metrics
+
+    s = load_sample(select_pairs(shared_data / "middlebury2014_motorcycle_Q")[0])
+    fit, aligned = aligned_right(s.left, s.right)
+    assert 0.2 < fit.offset_px < 0.45 and aligned is not s.right
+    before = disparity_metrics(sgbm_with_confidence(s.left, s.right, SGBMConfig())[0], s.gt).epe
+    after = disparity_metrics(sgbm_with_confidence(s.left, aligned, SGBMConfig())[0], s.gt).epe
+    assert after < before - 0.03

@@ -36,8 +36,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from ..alignment import aligned_right
 from ..cli import PROVIDERS, OneLineErrors, check_alpha
-from ..depth import depth_from_disparity, valid_disparity
+from ..depth import depth_from_disparity, image_evidence, valid_disparity
 from ..errors import ImageError, InferenceError, RRESMError
 from ..formats import (DISPARITY_SUFFIXES, IMAGE_SUFFIXES, PNG_SCALE, atomic_write, list_folder_pairs, read_disparity,
                        read_uint16_png)
@@ -345,23 +346,30 @@ def format_table(summary: Mapping[str, Mapping[str, float | int]],
     return "\n".join(lines)
 
 
-def sgbm_predictors(config: SGBMConfig = SGBMConfig()) -> dict[str, Predictor]:
+def sgbm_predictors(config: SGBMConfig = SGBMConfig(), align_rows: bool = True) -> dict[str, Predictor]:
     """The classical references: SGBM with holes filled (dense, comparable with the model), with its left-right
-    check as the confidence (:func:`rresm_infer.evaluation.baseline.left_right_confidence`), and raw SGBM."""
+    check as the confidence (:func:`rresm_infer.evaluation.baseline.left_right_confidence`), and raw SGBM.
+    ``align_rows``: on the pair with its rows re-aligned as the estimator re-aligns them for the model
+    (:func:`rresm_infer.alignment.aligned_right`), so that the two differ in the matcher only."""
+
+    def pair(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # The features come from the same content mask as the estimator's (rectified input: no window).
+        return (left, aligned_right(left, right, image_evidence(left))[1]) if align_rows else (left, right)
+
     return {
-        "sgbm_filled": lambda left, right: sgbm_with_confidence(left, right, config),
-        "sgbm_raw": lambda left, right: sgbm_disparity(left, right, config),
+        "sgbm_filled": lambda left, right: sgbm_with_confidence(*pair(left, right), config),
+        "sgbm_raw": lambda left, right: sgbm_disparity(*pair(left, right), config),
     }
 
 
 def model_predictor(model: Path, providers: str = "auto", min_network_side: int | None = None,
-                    target_disparity: float | None = None) -> Predictor:
+                    target_disparity: float | None = None, align_rows: bool = True) -> Predictor:
     """The RRESM model through the runtime's estimator, on already rectified pairs (no calibration): its disparity
     and, where the graph has one, its confidence."""
     from ..estimator import DepthEstimator  # imported here: SGBM-only use needs no onnxruntime session stack
 
     estimator = DepthEstimator(model=model, calibration=None, providers=providers, min_network_side=min_network_side,
-                               target_disparity=target_disparity)
+                               target_disparity=target_disparity, align_rows=align_rows)
 
     def predict(left: np.ndarray, right: np.ndarray) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         result = estimator.predict(left, right)
@@ -562,7 +570,7 @@ def depth_png_scales(choice: str) -> dict[str, float]:
 def depth_predictors(estimator: DepthEstimator, sgbm: SGBMConfig = SGBMConfig()) -> dict[str, DepthPredictor]:
     """The model and SGBM (holes filled, and raw) as raw pair -> depth on the original left grid.
 
-    SGBM goes through the estimator's own rectifier, validity rule (rectified window, x - d >= 0, range) and depth
+    SGBM goes through the estimator's own rectifier, row re-alignment (where the estimator has it on), validity rule (rectified window, x - d >= 0, range) and depth
     and resampling functions, so that the two methods differ in the matcher only.
     """
 
@@ -575,7 +583,10 @@ def depth_predictors(estimator: DepthEstimator, sgbm: SGBMConfig = SGBMConfig())
     def sgbm_depth(fill: bool) -> DepthPredictor:
         def run(left: np.ndarray, right: np.ndarray) -> np.ndarray:
             rect = estimator.rectifier((left.shape[1], left.shape[0]))
-            disparity = sgbm_disparity(*rect.rectify(left, right), sgbm, fill=fill)
+            left_r, right_r = rect.rectify(left, right)
+            if estimator.align_rows:
+                right_r = aligned_right(left_r, right_r, rect.valid_left() & image_evidence(left_r))[1]
+            disparity = sgbm_disparity(left_r, right_r, sgbm, fill=fill)
             valid = valid_disparity(disparity, float(sgbm.num_disparities), rect.valid_left())
             return rect.depth_to_original(depth_from_disparity(disparity, rect.focal_px, rect.baseline_mm, valid))
 
@@ -586,7 +597,7 @@ def depth_predictors(estimator: DepthEstimator, sgbm: SGBMConfig = SGBMConfig())
 
 def keyframe_predictors(
     model: Path, providers: str = "auto", alpha: float = -1.0, sgbm: SGBMConfig = SGBMConfig(),
-    target_disparity: float | None = None,
+    target_disparity: float | None = None, align_rows: bool = True,
 ) -> Callable[[Path], Mapping[str, DepthPredictor]]:
     """calibration file -> :func:`depth_predictors` of an estimator with that calibration.
 
@@ -602,7 +613,7 @@ def keyframe_predictors(
         content = calibration.read_bytes()
         if last is None or last[0] != content:
             estimator = DepthEstimator(model=model, calibration=calibration, providers=providers, alpha=alpha,
-                                       target_disparity=target_disparity)
+                                       target_disparity=target_disparity, align_rows=align_rows)
             last = (content, depth_predictors(estimator, sgbm))
         return last[1]
 
@@ -774,6 +785,9 @@ class _EvalCommand(OneLineErrors):
 @click.option("--target-disparity", type=click.FloatRange(min=0, min_open=True), default=None,
               help="As rresm-infer's, for every kind of DATA: a second pass, enlarged, where the model's "
                    "disparities (99th percentile, px) fall below this (default: off).")
+@click.option("--no-align-rows", is_flag=True,
+              help="As rresm-infer's: leave the rows as given, for the model and for SGBM (default: both get the "
+                   "estimator's row re-alignment, so that they differ in the matcher only).")
 @click.option("--depth-png-scale", type=click.Choice(["auto", "256", "128"]), default="auto", show_default=True,
               help="SCARED GT depth PNGs hold mm x this. auto: 128 for a sequence's depthmap/ frames (what the "
                    "toolkit's sequence extraction writes), 256 for a keyframe's left_depth_map.png (the toolkit "
@@ -789,7 +803,7 @@ class _EvalCommand(OneLineErrors):
 @click.option("--providers", "providers_alias", type=click.Choice(PROVIDERS), default=None, hidden=True)
 def main(data: tuple[Path, ...], model: Path | None, max_disparity: float, limit: int | None, out: Path, alpha: float,
          provider: str, scales: tuple[float, ...], min_network_side: int | None, target_disparity: float | None,
-         depth_png_scale: str, protocol: str, frame_step: int, providers_alias: str | None) -> None:
+         no_align_rows: bool, depth_png_scale: str, protocol: str, frame_step: int, providers_alias: str | None) -> None:
     """Evaluate the RRESM model and StereoSGBM (holes filled, and raw) on DATA, in the same run.
 
     DATA (one or more folders; several: disparity sets only): rectified pairs with GT disparity (left/ right/
@@ -802,6 +816,7 @@ def main(data: tuple[Path, ...], model: Path | None, max_disparity: float, limit
     or stereo_calib.json), every frame scored. Writes OUT/per_pair.csv (and for sequences OUT/per_frame.csv) and
     OUT/summary.json; exit status 2 on bad input."""
     provider = providers_alias or provider
+    align_rows = not no_align_rows
     png_scales = depth_png_scales(depth_png_scale)
     if model is None:
         from ..session import default_model_path
@@ -820,32 +835,34 @@ def main(data: tuple[Path, ...], model: Path | None, max_disparity: float, limit
         label = PROTOCOL_SEQUENCE + (f", 1 frame in {frame_step}" if frame_step > 1 else "")
         with tqdm(total=sum(len(s.frames[::frame_step]) for s in sequences), desc="frames", unit="frame",
                   disable=None) as bar:
-            predictors_for = keyframe_predictors(model, provider, alpha, sgbm_config, target_disparity)
+            predictors_for = keyframe_predictors(model, provider, alpha, sgbm_config, target_disparity, align_rows)
             frame_rows = evaluate_sequences(sequences, predictors_for, png_scales, frame_step, bar.update)
         rows, summary = summarize_sequences(frame_rows)
         columns = SEQUENCE_COLUMNS
         settings: dict[str, object] = {"kind": "scared", "protocol": label, "alpha": alpha,
                                        "depth_png_scale": png_scales, "frame_step": frame_step,
-                                       "target_disparity": target_disparity}
+                                       "target_disparity": target_disparity, "align_rows": align_rows}
     elif keyframes:
         label = PROTOCOL_KEYFRAME
         samples = (load_keyframe(k, png_scales["keyframe"])
                    for k in tqdm(keyframes, desc="keyframes", unit="keyframe", disable=None))
-        rows = evaluate_keyframes(samples, keyframe_predictors(model, provider, alpha, sgbm_config, target_disparity))
+        rows = evaluate_keyframes(samples, keyframe_predictors(model, provider, alpha, sgbm_config, target_disparity,
+                                                               align_rows))
         summary, columns = summarize_keyframes(rows), DEPTH_COLUMNS
         settings = {"kind": "scared", "protocol": label, "alpha": alpha, "depth_png_scale": png_scales["keyframe"],
-                    "target_disparity": target_disparity}
+                    "target_disparity": target_disparity, "align_rows": align_rows}
     else:
         pairs = [p for folder in data for p in select_pairs(folder)][:limit]
-        predictors = {"model": model_predictor(model, provider, min_network_side, target_disparity),
-                      **sgbm_predictors(sgbm_config)}
+        predictors = {"model": model_predictor(model, provider, min_network_side, target_disparity, align_rows),
+                      **sgbm_predictors(sgbm_config, align_rows)}
         samples_d = (load_sample(p) for p in tqdm(pairs, desc="pairs", unit="pair", disable=None))
         rows = evaluate_pairs(samples_d, predictors, max_disparity, scales)
         summary, columns = summarize(rows), DISPARITY_COLUMNS
         # inf (KITTI's and Middlebury's protocol) is written as "none": JSON has no inf, and null would read as unset
         cut_off = max_disparity if math.isfinite(max_disparity) else "none"
         settings = {"kind": "disparity", "max_disparity": cut_off, "scales": list(scales),
-                    "min_network_side": min_network_side, "target_disparity": target_disparity}
+                    "min_network_side": min_network_side, "target_disparity": target_disparity,
+                    "align_rows": align_rows}
     write_results(out, rows, {"data": [str(d) for d in data], "model": str(model), **settings, "sgbm": asdict(sgbm_config),
                               "methods": summary}, frame_rows)
     click.echo(format_table(summary, columns))

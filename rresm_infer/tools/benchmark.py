@@ -2,7 +2,7 @@
 
     rresm-bench [--model M.onnx] [--previous OLD.onnx] [--checkpoint C.pt] [--int8 M.int8.onnx] [--quick] [--json out.json]
 
-Paths (rows), each through the same SDK pipeline (rectify -> pre-process -> inference -> depth):
+Paths (rows), each through the same SDK pipeline (rectify -> align rows -> pre-process -> inference -> depth):
   ort-fp32          the model on onnxruntime's CPU provider, intra-op threads = physical cores
   ort-fp32:previous an earlier model on the same provider (only with --previous): a new model's cost against the
                     one it replaces, timed in the same rounds; its FLOPs are its own graph's
@@ -45,7 +45,8 @@ import numpy as np
 
 from . import require_export, require_onnx
 
-STAGES = ("rectify", "preprocess", "inference", "depth", "other")
+# "align": the rectified rows' check and re-alignment (the estimator's "alignment" and "rows")
+STAGES = ("rectify", "align", "preprocess", "inference", "depth", "other")
 FULL_SIZES = ((512, 640), (1024, 1280))  # (height, width)
 QUICK_SIZES = ((256, 320),)
 MATMUL_N = 2048
@@ -204,7 +205,9 @@ def build_path(spec: RowSpec, width: int, height: int) -> Callable[[np.ndarray, 
         est.session = _TorchSession(str(spec.checkpoint), est.session, spec.threads)  # type: ignore[assignment]
 
     def run(left: np.ndarray, right: np.ndarray) -> dict[str, float]:
-        return dict(est.predict(left, right).timings)
+        stages = dict(est.predict(left, right).timings)
+        stages["align"] = stages.pop("alignment", 0.0) + stages.pop("rows", 0.0)
+        return stages
 
     return run
 
@@ -226,7 +229,8 @@ def _sgbm_path(calibration, width: int, height: int) -> Callable[[np.ndarray, np
         valid = valid_disparity(disparity, config.num_disparities, rect.valid_left())
         depth_from_disparity(disparity, rect.focal_px, rect.baseline_mm, valid)
         t3 = time.perf_counter()
-        return {"rectify": (t1 - t0) * 1e3, "preprocess": 0.0, "inference": (t2 - t1) * 1e3, "depth": (t3 - t2) * 1e3}
+        return {"rectify": (t1 - t0) * 1e3, "align": 0.0, "preprocess": 0.0, "inference": (t2 - t1) * 1e3,
+                "depth": (t3 - t2) * 1e3}
 
     return run
 
@@ -403,14 +407,15 @@ def run_benchmark(
         row["speedup_vs_" + rows[0].name] = base["total_ms"]["median"] / row["total_ms"]["median"]
         row["inference_speedup_vs_" + rows[0].name] = base["stages_ms"]["inference"]["median"] / row["stages_ms"]["inference"]["median"]
         row["fraction_of_matmul"] = row["gflops_per_s"] / mm["median"] if row["gflops_per_s"] else None
-        pre_post = sum(row["stages_ms"][k]["median"] for k in ("rectify", "preprocess", "depth", "other"))
+        pre_post = sum(row["stages_ms"][k]["median"] for k in ("rectify", "align", "preprocess", "depth", "other"))
         row["pre_post_fraction"] = pre_post / row["total_ms"]["median"]
     return {"matmul_gflops": mm, "results": results}
 
 
 def format_table(report: dict) -> str:
     base = report["settings"]["baseline"]
-    head = (f"{'size':>10} {'path':<18} {'total ms':>15} {'rectify':>8} {'pre':>7} {'infer':>9} {'depth':>7} {'other':>6}"
+    head = (f"{'size':>10} {'path':<18} {'total ms':>15} {'rectify':>8} {'align':>6} {'pre':>7} {'infer':>9} {'depth':>7}"
+            f" {'other':>6}"
             f" {'x base':>6} {'GFLOP':>7} {'GFLOP/s':>8} {'%mm':>5} {'peak MB':>8}")
     lines = [head, "-" * len(head)]
     for r in report["results"]:
@@ -421,7 +426,8 @@ def format_table(report: dict) -> str:
         mem = f"{r['peak_rss_mb']:8.0f}" if r["peak_rss_mb"] else f"{'-':>8}"
         lines.append(
             f"{r['size'][0]:>4}x{r['size'][1]:<5} {r['path']:<18} {t['median']:7.1f} [{t['min']:.0f}-{t['max']:.0f}]".ljust(45)
-            + f" {s['rectify']['median']:8.1f} {s['preprocess']['median']:7.1f} {s['inference']['median']:9.1f}"
+            + f" {s['rectify']['median']:8.1f} {s['align']['median']:6.1f} {s['preprocess']['median']:7.1f}"
+            f" {s['inference']['median']:9.1f}"
             f" {s['depth']['median']:7.1f} {s['other']['median']:6.1f} {r['speedup_vs_' + base]:6.2f} {fl} {gs} {fr} {mem}"
         )
     for r in report["results"]:
