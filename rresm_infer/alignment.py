@@ -26,9 +26,9 @@ rectified inputs, SCARED dataset 1, whose swap changes |dy| by 0.01 px) the two 
 says nothing; without a calibration it is not measured.
 
 Row re-alignment: within the threshold the rows still disagree by tenths of a pixel (Middlebury Motorcycle Q 0.3 px,
-KITTI 2015 000005 a tilt of 0.3 px, a good SCARED calibration ~0.4 px), and the refinement's block match at the end
-of the graph is as sensitive to that as a classical matcher: from the ground truth itself it leaves 9.5 % of
-Motorcycle's pixels over 1 px off, 4.5 % with the right view moved 0.25 px down. :func:`fit_rows` fits the
+KITTI 2015 000005 0.3 px and a vertical scale, a good SCARED calibration 0.33 px), and the refinement's block match
+at the end of the graph is as sensitive to that as a classical matcher: from the ground truth itself it leaves 9.5 %
+of Motorcycle's pixels over 1 px off, 4.5 % with the right view moved 0.25 px down. :func:`fit_rows` fits the
 vertical offset of matched features as a plane in the image, dy = offset + tilt * x + stretch * y (a constant
 offset, a rotation about the optical axis, a vertical scale), keeping only the terms that every part of the image
 agrees on, and :func:`realign_rows` resamples the right view so that its rows meet the left's. Only the right view
@@ -322,7 +322,7 @@ class RowFit:
     width: int
     height: int
     inliers: int
-    residual_px: float  # robust spread (1.4826 x median absolute deviation) of the inliers about the plane
+    residual_px: float  # robust spread (1.4826 x median absolute deviation) of the inliers about the 3-term fit
 
     def at(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray | float:
         return (self.offset_px + self.tilt_px * (x - self.width / 2) / self.width
@@ -362,8 +362,9 @@ def fit_rows(
     to_input = w / size[0]
     # Corners from a copy at most _ROW_FIT_CORNER_WIDTH wide (the detector is the costliest step at full size);
     # LK then tracks them from there at the finer size.
-    corner_size = (min(size[0], _ROW_FIT_CORNER_WIDTH), round(size[1] * min(size[0], _ROW_FIT_CORNER_WIDTH) / size[0]))
-    to_fine = size[0] / corner_size[0]
+    corner_width = min(size[0], _ROW_FIT_CORNER_WIDTH)
+    corner_size = (corner_width, round(size[1] * corner_width / size[0]))
+    to_fine = size[0] / corner_width
     coarse = cv2.resize(grey_l, corner_size, interpolation=cv2.INTER_AREA) if to_fine > 1 else grey_l
     coarse_mask = cv2.resize(mask, corner_size, interpolation=cv2.INTER_NEAREST) if to_fine > 1 else mask
     start = cv2.goodFeaturesToTrack(coarse, _ROW_FIT_CORNERS, qualityLevel=0.01,
