@@ -570,8 +570,9 @@ def depth_png_scales(choice: str) -> dict[str, float]:
 def depth_predictors(estimator: DepthEstimator, sgbm: SGBMConfig = SGBMConfig()) -> dict[str, DepthPredictor]:
     """The model and SGBM (holes filled, and raw) as raw pair -> depth on the original left grid.
 
-    SGBM goes through the estimator's own rectifier, row re-alignment (where the estimator has it on), validity rule (rectified window, x - d >= 0, range) and depth
-    and resampling functions, so that the two methods differ in the matcher only.
+    SGBM goes through the estimator's own rectifier, row re-alignment (where the estimator has it on), validity rule
+    (rectified window, x - d >= 0, range) and depth and resampling functions, so that the two methods differ in the
+    matcher only.
     """
 
     def model(left: np.ndarray, right: np.ndarray) -> np.ndarray:
