@@ -191,3 +191,32 @@ def test_validation_curve_adds_up_step_time(tmp_path):
     assert curve["steps_logged"] == 5 and curve["median_sec_per_step"] == 1.5
     assert curve["validation"] == [{"step": 2, "compute_seconds": 1.5, "val_epe_px": 5.0},
                                    {"step": 4, "compute_seconds": 5.0, "val_epe_px": 2.5}]
+
+
+def test_profile_names_every_part_of_the_exported_graph(exported):
+    """The per-node profile's parts, on the graph the exporter writes: every stage found, nothing left over."""
+    from rresm_infer.tools.profile import profile
+
+    _, path, _, _ = exported
+    p = profile(path, 64, 96, runs=1, threads=1)
+    parts = set(p["by_part"])
+    assert {"feature net", "cost volume", "3-D hourglass", "mca/mamba2", "regression", "convex upsampling", "hfdo",
+            "photometric refinement", "edge snap"} <= parts
+    assert p["by_part"].get("other", {"share": 0.0})["share"] < 0.01
+    assert sum(v["ms"] for v in p["by_part"].values()) == pytest.approx(p["kernel_ms"])
+
+
+def test_unscoped_ops_are_told_apart_by_their_place_in_the_graph():
+    from rresm_infer.tools.profile import part_of, unscoped_parts
+
+    names = ["/feature/conv/Conv", "/Slice", "/Mul", "/aggregation/conv/Conv", "/head/head.0/Conv", "/Exp",
+             "/upsample/Conv", "/hfdo/Conv", "/Sub", "/box/AveragePool", "/snap/Mul"]
+    unscoped = unscoped_parts(names)
+    assert unscoped == {"/Slice": "cost volume", "/Mul": "cost volume", "/Exp": "regression",
+                        "/Sub": "photometric refinement"}
+    got = [part_of(n, "Conv", unscoped) for n in names]
+    assert got == ["feature net", "cost volume", "cost volume", "3-D hourglass", "regression", "regression",
+                   "convex upsampling", "hfdo", "photometric refinement", "photometric refinement", "edge snap"]
+    assert part_of("/Sub_1", "ReorderOutput", unscoped) == "layout"
+    # Graphs traced through RRESM.forward name their nodes under /model.
+    assert unscoped_parts(["/model/aggregation/a", "/model/Slice"]) == {"/model/Slice": "regression"}

@@ -2,9 +2,10 @@
 
     python -m rresm_infer.tools.profile MODEL.onnx [--size 512x640] [--runs 3] [--threads N]
 
-Parts are read off the exporter's node names (``/model/<module>/...``): feature net, cost volume (the loop of
-slice-multiply-sum sits directly in RRESM.forward), 3-D hourglass convs, MCA/Mamba2, regression head, HFDO, and
-"layout" for onnxruntime's own NCHWc reorders. Each Conv-like node's GFLOP/s joins the profile with
+Parts are read off the exporter's node names (``/model/<module>/...``): feature net, 3-D hourglass convs,
+MCA/Mamba2, regression head, convex upsampling, HFDO, photometric refinement, edge snap, and "layout" for
+onnxruntime's own NCHWc reorders. Ops of RRESM's own methods carry no module name; where they sit in the graph
+says what they are (:func:`unscoped_parts`). Each Conv-like node's GFLOP/s joins the profile with
 ``rresm_infer.tools.flops`` (nodes onnxruntime fused or renamed keep their share under their op type).
 """
 from __future__ import annotations
@@ -20,26 +21,54 @@ import numpy as np
 from . import require_onnx
 
 # Node-name prefixes of each part, after an optional "/model" (graphs traced through RRESM.forward have it, those
-# traced through forward_with_confidence do not).
+# traced through forward_with_confidence do not). The box means and pre-smoothing are the refinement's submodules.
 PARTS = (
     ("mca/mamba2", "/mca"),
     ("regression", "/head"),
+    ("convex upsampling", "/upsample/"),
     ("hfdo", "/hfdo/"),
     ("photometric refinement", "/refine/"),
+    ("photometric refinement", "/box"),
+    ("photometric refinement", "/presmooth"),
+    ("edge snap", "/snap/"),
     ("3-D hourglass", "/aggregation/"),
     ("feature net", "/feature/"),
 )
 
 
-def part_of(node: str, op: str) -> str:
-    name = node[len("/model"):] if node.startswith("/model/") else node
+def _local(node: str) -> str:
+    return node[len("/model"):] if node.startswith("/model/") else node
+
+
+def unscoped_parts(names: list[str]) -> dict[str, str]:
+    """{name: part} for the graph's nodes (in graph order) that no module names: RRESM's own ops. The trace keeps
+    the order of execution, so those before the 3-D hourglass are the correlation loop, those after HFDO (or after
+    the last head node, without HFDO) the photometric refinement's arithmetic, and those between the regression's
+    (soft-argmin, confidence)."""
+    local = [_local(n) for n in names]
+    first_hourglass = next((i for i, n in enumerate(local) if n.startswith("/aggregation/")), len(local))
+    last_scoped = [i for i, n in enumerate(local) if n.startswith(("/hfdo/", "/head", "/upsample/"))]
+    after = max(last_scoped, default=len(local))
+    out: dict[str, str] = {}
+    for i, (name, n) in enumerate(zip(names, local)):
+        if n.startswith("/") and n.count("/") == 1:
+            out[name] = ("cost volume" if i < first_hourglass else
+                         "photometric refinement" if i > after else "regression")
+    return out
+
+
+def part_of(node: str, op: str, unscoped: dict[str, str] | None = None) -> str:
+    """The model part of a profiled node, by its name (``unscoped``: :func:`unscoped_parts` of the graph)."""
+    name = _local(node)
     for part, key in PARTS:
         if key == "/mca" and key in name or name.startswith(key):
             return part
     if op in ("ReorderInput", "ReorderOutput"):
         return "layout"
-    if name.startswith("/") and name.count("/") == 1:  # ops of RRESM.forward itself: the correlation loop
-        return "cost volume"
+    if unscoped and node in unscoped:
+        return unscoped[node]
+    if name.startswith("/") and name.count("/") == 1:  # a node onnxruntime made: no graph position to go by
+        return "cost volume" if unscoped is None else "other"
     return "other"
 
 
@@ -63,6 +92,8 @@ def profile(model: str | Path, height: int, width: int, runs: int = 3, threads: 
         for _ in range(runs):
             session.run(None, feeds)
         events = json.loads(Path(session.end_profiling()).read_text())
+    graph = require_onnx().load(str(model))
+    unscoped = unscoped_parts([n.name for n in graph.graph.node])
     run_starts = sorted(e["ts"] for e in events if e.get("cat") == "Session" and e["name"] == "model_run")
     first = run_starts[-runs] if len(run_starts) >= runs else 0
     by_op: Counter[str] = Counter()
@@ -75,10 +106,10 @@ def profile(model: str | Path, height: int, width: int, runs: int = 3, threads: 
         node, op = e["name"][: -len("_kernel_time")], e["args"].get("op_name", "?")
         ms = e["dur"] / 1e3 / runs
         by_op[op] += ms
-        by_part[part_of(node, op)] += ms
+        by_part[part_of(node, op, unscoped)] += ms
         by_node[node] += ms
         ops[node] = op
-    flops = node_flops(model, height, width)
+    flops = node_flops(graph, height, width)
     total = sum(by_op.values())
     top = []
     for node, ms in by_node.most_common(15):
