@@ -42,6 +42,7 @@ import math
 import signal
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -176,84 +177,86 @@ def run(args: argparse.Namespace, keep: dict | None = None) -> dict:
             signal.signal(s, handler)
 
 
-def _run(args: argparse.Namespace, keep: dict | None, t_start: float, device: torch.device, bf16: bool,
-         stop: dict) -> dict:
-    from .datasets import build_dataset
-
-    ckpt = load_checkpoint(args.checkpoint)
-    config_dict, start_step = ckpt["config"], int(ckpt.get("step", 0))
-    crop = tuple(int(v) for v in args.crop.lower().split("x")) if args.crop else tuple(ckpt.get("crop", (224, 448)))
-    seed_everything(args.seed + start_step)
-    model = build_model(ckpt).to(device).train()
-    max_disp = model.config.max_disparity
-    optimizer = torch.optim.Adam(model.parameter_groups(args.lr), betas=(0.9, 0.999))
-    scales = [g["lr"] / args.lr for g in optimizer.param_groups]
-
-    train_set = build_dataset(args.data, crop=crop, seed=args.seed + start_step, train=True)
-    val_set = build_dataset(args.val, crop=crop, seed=0, train=False) if args.val else None
-    loader = DataLoader(
+def _loader(args: argparse.Namespace, train_set, device: torch.device, seed: int) -> DataLoader:
+    workers = args.workers > 0
+    return DataLoader(
         train_set, batch_size=args.batch, shuffle=True, num_workers=args.workers, drop_last=True,
-        generator=torch.Generator().manual_seed(args.seed + start_step), persistent_workers=args.workers > 0,
-        pin_memory=device.type == "cuda", prefetch_factor=4 if args.workers > 0 else None,
-        worker_init_fn=_worker_init if args.workers > 0 else None,
+        generator=torch.Generator().manual_seed(seed), persistent_workers=workers,
+        pin_memory=device.type == "cuda", prefetch_factor=4 if workers else None,
+        worker_init_fn=_worker_init if workers else None,
         # Spawned, not forked: a worker forked from a process whose OpenMP or CUDA threads already ran can deadlock
         # (seen in the test suite: a forked worker waiting on a futex for good).
-        multiprocessing_context="spawn" if args.workers > 0 else None,
+        multiprocessing_context="spawn" if workers else None,
     )
-    out = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    summary: dict = {"format": "rresm-burst/1", "checkpoint": str(args.checkpoint), "start_step": start_step,
-                     "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
-                     "torch": torch.__version__, "cuda": torch.version.cuda, "bf16": bf16, "data": args.data,
-                     "val": args.val, "crop": list(crop), "batch": args.batch, "workers": args.workers, "lr": args.lr,
-                     "warmup_steps": args.warmup_steps, "minutes": args.minutes, "half": args.half}
 
-    def validate_timed() -> tuple[str, float]:
-        if val_set is None:
-            return "", 0.0
+
+class _Outputs:
+    """What the burst leaves in ``args.out``: the summary (burst.json) and the weights in pieces, both rewritten
+    whole by :meth:`write`; ``keep``, if given, receives each checkpoint dict written (tests)."""
+
+    def __init__(self, args: argparse.Namespace, ckpt: dict, model: torch.nn.Module, crop: tuple[int, ...],
+                 keep: dict | None, t_start: float, device: torch.device, bf16: bool) -> None:
+        self.args, self.ckpt, self.model, self.crop, self.keep, self.t_start = args, ckpt, model, crop, keep, t_start
+        self.start_step = int(ckpt.get("step", 0))
+        self.folder = args.out
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.summary: dict = {
+            "format": "rresm-burst/1", "checkpoint": str(args.checkpoint), "start_step": self.start_step,
+            "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+            "torch": torch.__version__, "cuda": torch.version.cuda, "bf16": bf16, "data": args.data,
+            "val": args.val, "crop": list(crop), "batch": args.batch, "workers": args.workers, "lr": args.lr,
+            "warmup_steps": args.warmup_steps, "minutes": args.minutes, "half": args.half}
+
+    def checkpoint(self, step: int) -> dict:
+        state = {k: v.detach().cpu() for k, v in self.model.state_dict().items()}
+        return {"config": self.ckpt["config"], "state_dict": state, "step": self.start_step + step,
+                "training_data": f"{self.ckpt.get('training_data', 'unknown')} + gpu_burst {self.args.data} "
+                                 f"({step} steps)",
+                "crop": list(self.crop), "batch": self.args.batch}
+
+    def write(self, step: int) -> float:
+        """The pieces and burst.json after ``step`` steps; returns the seconds it took."""
         t0 = time.perf_counter()
-        epe = validate(model, val_set, device, bf16, max_disp)
-        return f"{epe:.4f}", time.perf_counter() - t0
-
-    def checkpoint_dict(step: int) -> dict:
-        state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-        return {"config": config_dict, "state_dict": state, "step": start_step + step,
-                "training_data": f"{ckpt.get('training_data', 'unknown')} + gpu_burst {args.data} ({step} steps)",
-                "crop": list(crop), "batch": args.batch}
-
-    def write(step: int) -> float:
-        t0 = time.perf_counter()
-        final = checkpoint_dict(step)
-        if keep is not None:
-            keep.update(final)
-        summary["pieces"] = write_pieces(final, out, int(args.piece_mib * 2 ** 20), args.half)
-        summary.update(steps=step, elapsed_s=round(time.perf_counter() - t_start, 1))
-        tmp = out / "burst.json.part"
-        tmp.write_text(json.dumps(summary, indent=1))
-        tmp.replace(out / "burst.json")
+        final = self.checkpoint(step)
+        if self.keep is not None:
+            self.keep.update(final)
+        self.summary["pieces"] = write_pieces(final, self.folder, int(self.args.piece_mib * 2 ** 20), self.args.half)
+        self.summary.update(steps=step, elapsed_s=round(time.perf_counter() - self.t_start, 1))
+        self.write_summary()
         return time.perf_counter() - t0
 
-    val_before, val_s = validate_timed()
-    summary["val_epe_before"] = float(val_before) if val_before else None
-    write_s = write(0)
-    # What must fit after the last step: one more validation and one more write, with a margin.
-    deadline = t_start + args.minutes * 60.0 - (1.5 * (val_s + write_s) + 5.0)
-    train_start = time.perf_counter()
+    def write_summary(self) -> None:
+        tmp = self.folder / "burst.json.part"
+        tmp.write_text(json.dumps(self.summary, indent=1))
+        tmp.replace(self.folder / "burst.json")
 
-    log = open(out / "burst_log.csv", "w", newline="")
-    writer = csv.writer(log)
-    writer.writerow(LOG_COLUMNS)
-    writer.writerow([0, "", "", "", "", "", "", "", f"{time.perf_counter() - t_start:.1f}", val_before])
-    step, samples, last_save, waits, steps_s = 0, 0, time.perf_counter(), 0.0, []
-    done = False
-    while not done:
+
+@dataclass
+class _Progress:
+    """The training loop's counts: steps, pairs, seconds waiting for data and each step's seconds."""
+
+    step: int = 0
+    samples: int = 0
+    waits: float = 0.0
+    step_seconds: list[float] = field(default_factory=list)
+
+
+def _train(args: argparse.Namespace, model: torch.nn.Module, loader: DataLoader, outputs: _Outputs,
+           writer, log, device: torch.device, bf16: bool, deadline: float, stop: dict) -> _Progress:
+    """Steps until the deadline, a signal or a non-finite loss (``outputs.summary["error"]`` says so), each logged,
+    the weights rewritten every ``--save-every-s`` seconds."""
+    optimizer = torch.optim.Adam(model.parameter_groups(args.lr), betas=(0.9, 0.999))
+    scales = [g["lr"] / args.lr for g in optimizer.param_groups]
+    max_disp = model.config.max_disparity
+    progress, train_start, last_save = _Progress(), time.perf_counter(), time.perf_counter()
+    while True:
         t_wait = time.perf_counter()
         for batch in loader:
             t0 = time.perf_counter()
             wait = t0 - t_wait
             fraction = (t0 - train_start) / max(deadline - train_start, 1e-6)
             for group, scale in zip(optimizer.param_groups, scales):
-                group["lr"] = lr_at(args.lr, step, fraction, args.warmup_steps) * scale
+                group["lr"] = lr_at(args.lr, progress.step, fraction, args.warmup_steps) * scale
             left = batch["left"].to(device, non_blocking=True)
             right = batch["right"].to(device, non_blocking=True)
             gt = batch["disparity"].to(device, non_blocking=True)
@@ -264,48 +267,82 @@ def _run(args: argparse.Namespace, keep: dict | None, t_start: float, device: to
             loss.backward()
             optimizer.step()
             value = float(loss.detach())  # also the step's synchronisation point
-            step += 1
-            samples += left.shape[0]
+            progress.step += 1
+            progress.samples += left.shape[0]
             now = time.perf_counter()
-            waits += wait
-            steps_s.append(now - t0)
-            writer.writerow([step, f"{value:.4f}", *(f"{float(q):.4f}" for q in parts),
+            progress.waits += wait
+            progress.step_seconds.append(now - t0)
+            writer.writerow([progress.step, f"{value:.4f}", *(f"{float(q):.4f}" for q in parts),
                              f"{max(g['lr'] for g in optimizer.param_groups):.3g}", f"{now - t0:.3f}", f"{wait:.3f}",
-                             f"{now - t_start:.1f}", ""])
+                             f"{now - outputs.t_start:.1f}", ""])
             if not math.isfinite(value):
-                summary["error"] = f"loss became {value} at step {step}; the last finite weights were written before"
-                done = True
-                break
+                outputs.summary["error"] = (f"loss became {value} at step {progress.step}; the last finite weights "
+                                            "were written before")
+                return progress
             if now - last_save > args.save_every_s:
                 log.flush()
-                write(step)
+                outputs.write(progress.step)
                 last_save = time.perf_counter()
             if stop["signal"] is not None or time.perf_counter() >= deadline:
-                done = True
-                break
+                return progress
             t_wait = time.perf_counter()
-    summary["stopped_by"] = (f"signal {stop['signal']}" if stop["signal"] is not None else
-                             "non-finite loss" if "error" in summary else "deadline")
-    val_after, _ = validate_timed()
-    writer.writerow([step, "", "", "", "", "", "", "", f"{time.perf_counter() - t_start:.1f}", val_after])
-    log.close()
+
+
+def _run(args: argparse.Namespace, keep: dict | None, t_start: float, device: torch.device, bf16: bool,
+         stop: dict) -> dict:
+    from .datasets import build_dataset
+
+    ckpt = load_checkpoint(args.checkpoint)
+    start_step = int(ckpt.get("step", 0))
+    crop = tuple(int(v) for v in args.crop.lower().split("x")) if args.crop else tuple(ckpt.get("crop", (224, 448)))
+    seed_everything(args.seed + start_step)
+    model = build_model(ckpt).to(device).train()
+    train_set = build_dataset(args.data, crop=crop, seed=args.seed + start_step, train=True)
+    val_set = build_dataset(args.val, crop=crop, seed=0, train=False) if args.val else None
+    outputs = _Outputs(args, ckpt, model, crop, keep, t_start, device, bf16)
+    summary = outputs.summary
+
+    def validate_timed() -> tuple[str, float]:
+        if val_set is None:
+            return "", 0.0
+        t0 = time.perf_counter()
+        epe = validate(model, val_set, device, bf16, model.config.max_disparity)
+        return f"{epe:.4f}", time.perf_counter() - t0
+
+    val_before, val_s = validate_timed()
+    summary["val_epe_before"] = float(val_before) if val_before else None
+    write_s = outputs.write(0)
+    # What must fit after the last step: one more validation and one more write, with a margin.
+    deadline = t_start + args.minutes * 60.0 - (1.5 * (val_s + write_s) + 5.0)
+    train_start = time.perf_counter()
+    with open(args.out / "burst_log.csv", "w", newline="") as log:
+        writer = csv.writer(log)
+        writer.writerow(LOG_COLUMNS)
+        writer.writerow([0, "", "", "", "", "", "", "", f"{time.perf_counter() - t_start:.1f}", val_before])
+        progress = _train(args, model, _loader(args, train_set, device, args.seed + start_step), outputs, writer,
+                          log, device, bf16, deadline, stop)
+        summary["stopped_by"] = (f"signal {stop['signal']}" if stop["signal"] is not None else
+                                 "non-finite loss" if "error" in summary else "deadline")
+        val_after, _ = validate_timed()
+        writer.writerow([progress.step, "", "", "", "", "", "", "", f"{time.perf_counter() - t_start:.1f}",
+                         val_after])
     train_s = time.perf_counter() - train_start
-    steps_sorted = sorted(steps_s) or [float("nan")]
+    steps_sorted = sorted(progress.step_seconds) or [float("nan")]
     summary.update(
-        val_epe_after=float(val_after) if val_after else None, samples=samples, train_s=round(train_s, 1),
+        val_epe_after=float(val_after) if val_after else None, samples=progress.samples, train_s=round(train_s, 1),
         median_step_s=round(steps_sorted[len(steps_sorted) // 2], 4),
-        data_wait_fraction=round(waits / max(train_s, 1e-9), 3),
-        samples_per_s=round(samples / max(train_s, 1e-9), 2),
+        data_wait_fraction=round(progress.waits / max(train_s, 1e-9), 3),
+        samples_per_s=round(progress.samples / max(train_s, 1e-9), 2),
         peak_mem_mib=round(torch.cuda.max_memory_allocated(device) / 2 ** 20) if device.type == "cuda" else None)
     if "error" not in summary:
-        write(step)
-    else:
+        outputs.write(progress.step)
+    else:  # the pieces stay those of the last finite weights
         summary.update(elapsed_s=round(time.perf_counter() - t_start, 1))
-        (out / "burst.json").write_text(json.dumps(summary, indent=1))
-    print(f"gpu_burst: {step} steps ({samples} pairs, {summary['samples_per_s']} pairs/s, median step "
-          f"{summary['median_step_s']} s, data wait {summary['data_wait_fraction']:.0%}) in {train_s:.0f} s on "
+        outputs.write_summary()
+    print(f"gpu_burst: {progress.step} steps ({progress.samples} pairs, {summary['samples_per_s']} pairs/s, median "
+          f"step {summary['median_step_s']} s, data wait {summary['data_wait_fraction']:.0%}) in {train_s:.0f} s on "
           f"{summary['device']}; val EPE {val_before or '-'} -> {val_after or '-'} px; "
-          f"{len(summary['pieces']['pieces'])} pieces in {out}", flush=True)
+          f"{len(summary['pieces']['pieces'])} pieces in {args.out}", flush=True)
     return summary
 
 

@@ -136,6 +136,32 @@ def test_burst_trains_for_its_seconds_and_its_pieces_reassemble(random_small, tm
     assert changed > 100  # it trained
 
 
+def test_burst_stops_at_a_non_finite_loss_and_keeps_the_last_finite_weights(random_small, tmp_path, monkeypatch):
+    checkpoint, _ = random_small
+    real = gpu_burst.stage_losses
+    calls = {"n": 0}
+
+    def losses(pred, gt, max_disp):
+        loss, parts = real(pred, gt, max_disp)
+        calls["n"] += 1
+        return (loss * float("nan") if calls["n"] == 2 else loss), parts
+
+    monkeypatch.setattr(gpu_burst, "stage_losses", losses)
+    out = tmp_path / "out"
+    summary = gpu_burst.run(gpu_burst.parse_args(
+        ["run", "--checkpoint", str(checkpoint), "--out", str(out), "--minutes", "5", "--crop", "64x128",
+         "--batch", "1", "--workers", "0", "--val", "", "--save-every-s", "0"]))
+    # "steps" counts the steps in the weights written: the NaN step's are not.
+    assert summary["stopped_by"] == "non-finite loss" and summary["steps"] == 1
+    assert "loss became nan at step 2" in summary["error"]
+    on_disk = json.loads((out / "burst.json").read_text())
+    assert on_disk["error"] == summary["error"] and on_disk["stopped_by"] == "non-finite loss"
+    # The pieces are the step-1 write (save-every-s 0 rewrites after every finite step), not the NaN step's weights.
+    back = gpu_burst.assemble(out)
+    assert back["step"] == 3 + 1 and all(torch.isfinite(v).all() for v in back["state_dict"].values()
+                                         if v.is_floating_point())
+
+
 def test_lr_schedule_warms_up_then_decays_to_its_floor():
     assert gpu_burst.lr_at(1.0, 0, 0.0, 10) == pytest.approx(0.1)
     assert gpu_burst.lr_at(1.0, 9, 0.0, 10) == pytest.approx(1.0)
