@@ -25,7 +25,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
-from .config import get_config
+from .config import RRESMConfig, get_config
 from .loss import stage_losses
 from .rresm import RRESM
 
@@ -43,8 +43,6 @@ def load_checkpoint(path: str | Path) -> dict:
 
 def build_model(ckpt_or_config) -> RRESM:
     """RRESM from a config name, a config, or a checkpoint dict (``{"config": ..., "state_dict": ...}``)."""
-    from .config import RRESMConfig
-
     if isinstance(ckpt_or_config, str):
         return RRESM(get_config(ckpt_or_config))
     if isinstance(ckpt_or_config, RRESMConfig):
@@ -211,18 +209,10 @@ def config_changes(assignments: list[str], config) -> dict:
     return changes
 
 
-def train(args: argparse.Namespace) -> Path:
-    distributed, rank, world, local_rank = setup_distributed()
-    device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    seed_everything(args.seed + rank)
-    out = Path(args.out).expanduser()
-    out.mkdir(parents=True, exist_ok=True)
-
-    from .datasets import build_dataset  # torch + data deps only when training
-
-    crop = tuple(int(v) for v in args.crop.lower().split("x"))
+def _model_and_optimizer(args: argparse.Namespace, device: torch.device,
+                         distributed: bool) -> tuple[RRESMConfig, RRESM, torch.optim.Optimizer, int]:
+    """(config, model, Adam, start step): the config named or the resumed checkpoint's, with ``--set`` applied; a
+    latest.pt also brings its step and Adam's moments (the learning rate stays this command's)."""
     config = get_config(args.config)
     start_step, ckpt = 0, None
     if args.resume:
@@ -245,20 +235,42 @@ def train(args: argparse.Namespace) -> Path:
             # Adam's moments carry over, the learning rate is this command's: that is how a run is stepped down.
             for group, fresh in zip(optimizer.param_groups, model.parameter_groups(args.lr)):
                 group["lr"] = fresh["lr"]
-    ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None) if distributed else model
+    return config, model, optimizer, start_step
 
-    bf16 = args.bf16 == "on" or (args.bf16 == "auto" and device.type == "cpu" and bf16_autocast_helps())
-    train_set = build_dataset(args.data, crop=crop, seed=args.seed, train=True)
-    val_set = build_dataset(args.val, crop=crop, seed=args.seed, train=False) if args.val and rank == 0 else None
+
+def _loader(args: argparse.Namespace, train_set, start_step: int, world: int, rank: int,
+            distributed: bool) -> tuple[DataLoader, DistributedSampler | None]:
     # The data order's seed moves with the start step: a resumed run draws new samples instead of replaying the
     # first ones of the original order, and is still deterministic for (seed, checkpoint).
     order_seed = args.seed + start_step
     sampler = DistributedSampler(train_set, num_replicas=world, rank=rank, seed=order_seed) if distributed else None
-    generator = torch.Generator().manual_seed(order_seed)
     loader = DataLoader(
         train_set, batch_size=args.batch, shuffle=sampler is None, sampler=sampler, num_workers=args.workers,
-        drop_last=True, generator=generator, persistent_workers=args.workers > 0,
+        drop_last=True, generator=torch.Generator().manual_seed(order_seed), persistent_workers=args.workers > 0,
     )
+    return loader, sampler
+
+
+def train(args: argparse.Namespace) -> Path:
+    distributed, rank, world, local_rank = setup_distributed()
+    device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    seed_everything(args.seed + rank)
+    out = Path(args.out).expanduser()
+    out.mkdir(parents=True, exist_ok=True)
+
+    from .datasets import build_dataset  # torch + data deps only when training
+
+    crop = tuple(int(v) for v in args.crop.lower().split("x"))
+    config, model, optimizer, start_step = _model_and_optimizer(args, device, distributed)
+    ddp = (torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None)
+           if distributed else model)
+
+    bf16 = args.bf16 == "on" or (args.bf16 == "auto" and device.type == "cpu" and bf16_autocast_helps())
+    train_set = build_dataset(args.data, crop=crop, seed=args.seed, train=True)
+    val_set = build_dataset(args.val, crop=crop, seed=args.seed, train=False) if args.val and rank == 0 else None
+    loader, sampler = _loader(args, train_set, start_step, world, rank, distributed)
 
     progress = None
     if rank == 0 and not args.no_progress:
