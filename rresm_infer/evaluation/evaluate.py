@@ -830,55 +830,79 @@ def main(data: tuple[Path, ...], model: Path | None, max_disparity: float, limit
         raise ImageError(f"no SCARED sequence: no keyframe folder holds {SEQUENCE_LEFT}/ {SEQUENCE_RIGHT}/ "
                          f"{SEQUENCE_GT}/", data[0])
     keyframes = find_keyframes(data[0])[:limit] if len(data) == 1 and not sequences else []
-    frame_rows: list[Row] = []
-    label = ""
     if sequences:
-        label = PROTOCOL_SEQUENCE + (f", 1 frame in {frame_step}" if frame_step > 1 else "")
-        with tqdm(total=sum(len(s.frames[::frame_step]) for s in sequences), desc="frames", unit="frame",
-                  disable=None) as bar:
-            predictors_for = keyframe_predictors(model, provider, alpha, sgbm_config, target_disparity, align_rows)
-            frame_rows = evaluate_sequences(sequences, predictors_for, png_scales, frame_step, bar.update)
-        rows, summary = summarize_sequences(frame_rows)
-        columns = SEQUENCE_COLUMNS
-        settings: dict[str, object] = {"kind": "scared", "protocol": label, "alpha": alpha,
-                                       "depth_png_scale": png_scales, "frame_step": frame_step,
-                                       "target_disparity": target_disparity, "align_rows": align_rows}
+        predictors_for = keyframe_predictors(model, provider, alpha, sgbm_config, target_disparity, align_rows)
+        run = _run_sequences(sequences, predictors_for, png_scales, frame_step, alpha)
     elif keyframes:
-        label = PROTOCOL_KEYFRAME
-        samples = (load_keyframe(k, png_scales["keyframe"])
-                   for k in tqdm(keyframes, desc="keyframes", unit="keyframe", disable=None))
-        rows = evaluate_keyframes(samples, keyframe_predictors(model, provider, alpha, sgbm_config, target_disparity,
-                                                               align_rows))
-        summary, columns = summarize_keyframes(rows), DEPTH_COLUMNS
-        settings = {"kind": "scared", "protocol": label, "alpha": alpha, "depth_png_scale": png_scales["keyframe"],
-                    "target_disparity": target_disparity, "align_rows": align_rows}
+        predictors_for = keyframe_predictors(model, provider, alpha, sgbm_config, target_disparity, align_rows)
+        run = _run_keyframes(keyframes, predictors_for, png_scales["keyframe"], alpha)
     else:
         pairs = [p for folder in data for p in select_pairs(folder)][:limit]
         predictors = {"model": model_predictor(model, provider, min_network_side, target_disparity, align_rows),
                       **sgbm_predictors(sgbm_config, align_rows)}
-        samples_d = (load_sample(p) for p in tqdm(pairs, desc="pairs", unit="pair", disable=None))
-        rows = evaluate_pairs(samples_d, predictors, max_disparity, scales)
-        summary, columns = summarize(rows), DISPARITY_COLUMNS
-        # inf (KITTI's and Middlebury's protocol) is written as "none": JSON has no inf, and null would read as unset
-        cut_off = max_disparity if math.isfinite(max_disparity) else "none"
-        settings = {"kind": "disparity", "max_disparity": cut_off, "scales": list(scales),
-                    "min_network_side": min_network_side, "target_disparity": target_disparity,
-                    "align_rows": align_rows}
-    write_results(out, rows, {"data": [str(d) for d in data], "model": str(model), **settings, "sgbm": asdict(sgbm_config),
-                              "methods": summary}, frame_rows)
-    click.echo(format_table(summary, columns))
-    if sequences:
-        click.echo(f"protocol: {label} (every frame with GT of each keyframe's sequence, frames under 10 % GT "
+        run = _run_pairs(pairs, predictors, max_disparity, scales, min_network_side)
+    run.settings.update(target_disparity=target_disparity, align_rows=align_rows)
+    write_results(out, run.rows, {"data": [str(d) for d in data], "model": str(model), **run.settings,
+                                  "sgbm": asdict(sgbm_config), "methods": run.summary}, run.frame_rows)
+    _echo_report(run)
+    click.echo(f"results in {out}")
+
+
+@dataclass
+class _Run:
+    """One evaluation's rows, summary, table columns and settings (summary.json), and a sequence's per-frame rows."""
+
+    rows: list[Row]
+    summary: dict[str, dict[str, float | int]]
+    columns: Sequence
+    settings: dict[str, object]
+    frame_rows: list[Row]
+
+
+def _run_sequences(sequences: list[SequenceFiles], predictors_for: Callable, png_scales: dict[str, float],
+                   frame_step: int, alpha: float) -> _Run:
+    label = PROTOCOL_SEQUENCE + (f", 1 frame in {frame_step}" if frame_step > 1 else "")
+    with tqdm(total=sum(len(s.frames[::frame_step]) for s in sequences), desc="frames", unit="frame",
+              disable=None) as bar:
+        frame_rows = evaluate_sequences(sequences, predictors_for, png_scales, frame_step, bar.update)
+    rows, summary = summarize_sequences(frame_rows)
+    return _Run(rows, summary, SEQUENCE_COLUMNS, {"kind": "scared", "protocol": label, "alpha": alpha,
+                                                  "depth_png_scale": png_scales, "frame_step": frame_step}, frame_rows)
+
+
+def _run_keyframes(keyframes: list[KeyframeFiles], predictors_for: Callable, png_scale: float, alpha: float) -> _Run:
+    samples = (load_keyframe(k, png_scale) for k in tqdm(keyframes, desc="keyframes", unit="keyframe", disable=None))
+    rows = evaluate_keyframes(samples, predictors_for)
+    return _Run(rows, summarize_keyframes(rows), DEPTH_COLUMNS,
+                {"kind": "scared", "protocol": PROTOCOL_KEYFRAME, "alpha": alpha, "depth_png_scale": png_scale}, [])
+
+
+def _run_pairs(pairs: list[PairFiles], predictors: dict[str, Predictor], max_disparity: float,
+               scales: tuple[float, ...], min_network_side: int | None) -> _Run:
+    samples = (load_sample(p) for p in tqdm(pairs, desc="pairs", unit="pair", disable=None))
+    rows = evaluate_pairs(samples, predictors, max_disparity, scales)
+    # inf (KITTI's and Middlebury's protocol) is written as "none": JSON has no inf, and null would read as unset
+    cut_off = max_disparity if math.isfinite(max_disparity) else "none"
+    return _Run(rows, summarize(rows), DISPARITY_COLUMNS,
+                {"kind": "disparity", "max_disparity": cut_off, "scales": list(scales),
+                 "min_network_side": min_network_side}, [])
+
+
+def _echo_report(run: _Run) -> None:
+    """The tables rresm-eval prints: the summary, and per protocol what it scored or its bands and confidence."""
+    click.echo(format_table(run.summary, run.columns))
+    protocol = run.settings.get("protocol", "")
+    if run.columns is SEQUENCE_COLUMNS:
+        click.echo(f"protocol: {protocol} (every frame with GT of each keyframe's sequence, frames under 10 % GT "
                    "skipped; MAE per keyframe = mean over its frames, then the plain mean over keyframes, as the "
                    "SCARED toolkit and papers). Per keyframe, MAE mm:")
-        click.echo(format_keyframes(rows))
-    elif keyframes:
-        click.echo(f"protocol: {label} (one frame per keyframe, its own GT; papers report the sequence mean: give "
+        click.echo(format_keyframes(run.rows))
+    elif run.columns is DEPTH_COLUMNS:
+        click.echo(f"protocol: {protocol} (one frame per keyframe, its own GT; papers report the sequence mean: give "
                    f"each keyframe's {SEQUENCE_LEFT}/ {SEQUENCE_RIGHT}/ {SEQUENCE_GT}/ frames, docs/evaluation.md)")
-    if columns is DISPARITY_COLUMNS:
+    else:
         click.echo("EPE by GT disparity band (px) and within 2 px of a GT disparity jump:")
-        click.echo(format_table(summary, BAND_COLUMNS))
+        click.echo(format_table(run.summary, BAND_COLUMNS))
         click.echo("Confidence: AUSE (px) and EPE of the most confident half / EPE of all (model: its confidence "
                    "output; sgbm_filled: SGBM's left-right check):")
-        click.echo(format_table(summary, CONFIDENCE_COLUMNS))
-    click.echo(f"results in {out}")
+        click.echo(format_table(run.summary, CONFIDENCE_COLUMNS))
