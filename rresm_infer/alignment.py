@@ -422,12 +422,14 @@ def _robust_fit(design: np.ndarray, dy: np.ndarray, min_matches: int) -> tuple[n
 
 
 def aligned_right(
-    left: np.ndarray, right: np.ndarray, valid: np.ndarray | None = None, *, threshold_px: float = DEFAULT_THRESHOLD_PX
+    left: np.ndarray, right: np.ndarray, valid: np.ndarray | None = None, *, threshold_px: float = DEFAULT_THRESHOLD_PX,
+    fit: RowFit | None = None,
 ) -> tuple[RowFit | None, np.ndarray]:
     """(the rows' fit or None, the right view re-aligned where the fit :meth:`~RowFit.corrects`, else as given):
     what the estimator runs before the network, and ``rresm-eval`` before SGBM too, so that the two matchers see
-    the same pair."""
-    fit = fit_rows(left, right, valid)
+    the same pair. ``fit``: apply this one (another pair's of the same cameras, the same size) instead of fitting."""
+    if fit is None:
+        fit = fit_rows(left, right, valid)
     if fit is None or not fit.corrects(threshold_px):
         return fit, right
     return fit, realign_rows(right, fit)

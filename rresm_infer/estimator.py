@@ -137,7 +137,8 @@ class DepthEstimator:
         focal_px, baseline_mm, doffs_px: the geometry of rectified inputs without a calibration (below).
         intra_op_threads: onnxruntime's (or OpenVINO's) thread count; None: its own choice.
         alignment_check: measure the rectified rows' vertical misalignment and warn when it is large (below).
-        align_rows: fit the rows' residual vertical offset and resample the right view to remove it (below).
+        align_rows: fit the rows' residual vertical offset and resample the right view to remove it; or a
+            ``RowFit`` (another pair's ``result.rows``) to apply to every pair without fitting (below).
         trt_fp16_enable, trt_engine_cache_path, io_binding: GPU options (below).
         max_pixels: the largest view (width x height) accepted, read from the file header before decoding.
         min_confidence: ``valid`` also needs the network's confidence at least this (below).
@@ -154,7 +155,9 @@ class DepthEstimator:
     reaches 0.1 px and stays within the alignment threshold (2 px; beyond, the calibration does not fit and the
     warning stands) the right view is resampled vertically before the network. Disparities stay on the left's grid.
     ``result.rows`` holds the fit, ``result.rows_realigned`` whether it was applied (also an INFO log line), and
-    ``result.rectified_right`` is the view the network saw.
+    ``result.rectified_right`` is the view the network saw. The offset belongs to the cameras and their
+    calibration, not to the scene: where those stay (a video), ``align_rows=result.rows`` of one well-textured pair
+    applies that fit to every later pair of its size, and only the resampling is paid.
 
     Rectified inputs: ``focal_px`` and ``baseline_mm`` (and ``doffs_px``, default 0, the x-difference cx1 - cx0 of
     the principal points) give depth = f * B / (d + doffs); so does a Middlebury ``calib.txt`` as ``calibration``.
@@ -209,7 +212,7 @@ class DepthEstimator:
         doffs_px: float | None = None,
         intra_op_threads: int | None = None,
         alignment_check: bool = True,
-        align_rows: bool = True,
+        align_rows: bool | RowFit = True,
         trt_fp16_enable: bool = True,
         trt_engine_cache_path: str | Path | None = None,
         io_binding: bool | None = None,
@@ -230,7 +233,10 @@ class DepthEstimator:
         self.target_disparity = None if target_disparity is None else float(target_disparity)
         self.max_pixels = check_max_pixels(max_pixels)  # per view; see rresm_infer.images
         self.alignment_check = bool(alignment_check)
-        self.align_rows = bool(align_rows)
+        if not isinstance(align_rows, (bool, np.bool_, RowFit)):
+            raise ValueError(f"align_rows must be True, False or a RowFit (a result's rows), got {align_rows!r}")
+        self.align_rows = True if isinstance(align_rows, RowFit) else bool(align_rows)
+        self.fixed_rows: RowFit | None = align_rows if isinstance(align_rows, RowFit) else None
         self.color_order = check_color_order(color_order)
         if not (0 < scale <= 1):
             raise ValueError(f"scale must be in (0, 1], got {scale}")
@@ -378,7 +384,7 @@ class DepthEstimator:
         if not self.align_rows:
             return None, right
         with _timed(timings, "rows"):
-            rows, realigned = aligned_right(left, right, content)
+            rows, realigned = aligned_right(left, right, content, fit=self.fixed_rows)
         if realigned is not right:
             log.info("rows re-aligned: the right view moved %+.2f px at the centre (tilt %+.2f, stretch %+.2f px "
                      "across the image; %d features)", rows.offset_px, rows.tilt_px, rows.stretch_px, rows.inliers)
@@ -396,6 +402,10 @@ class DepthEstimator:
                 f"images are {w}x{h} but the calibration {self._source} is for {cw}x{ch}",
                 left if not isinstance(left, np.ndarray) else None,
             )
+        fixed = self.fixed_rows
+        if fixed is not None and (fixed.width, fixed.height) != (w, h):
+            raise ImageError(f"images are {w}x{h} but the row fit given as align_rows is for {fixed.width}x"
+                             f"{fixed.height}", left if not isinstance(left, np.ndarray) else None)
         return left_img, right_img
 
     def _rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[StereoRectifier | None, np.ndarray, np.ndarray]:

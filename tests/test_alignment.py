@@ -12,6 +12,7 @@ from rresm_infer import DepthEstimator
 from rresm_infer.alignment import (DEFAULT_THRESHOLD_PX, MIN_ROW_CORRECTION_PX, RowFit, aligned_right, check_alignment,
                                   fit_rows, realign_rows)
 from rresm_infer.cli import main
+from rresm_infer.errors import ImageError
 
 D5K1 = "scared_d5k1_toolkit_depth"
 D1K1 = "scared_d1k1_raw_rectified"
@@ -208,6 +209,47 @@ def test_estimator_realigns_and_says_so(model_factory, caplog):
     off = DepthEstimator(model, min_network_side=0, align_rows=False).predict(left, right)
     assert off.rows is None and not off.rows_realigned and "rows" not in off.timings
     np.testing.assert_array_equal(off.rectified_right, right)
+
+
+def test_a_given_row_fit_is_applied_without_fitting_again(model_factory, monkeypatch):
+    """align_rows=<a result's rows>: the same right view as the fit made from that pair, with no tracking at all."""
+    import rresm_infer.alignment as alignment
+
+    grey = texture(256, 320, seed=9)
+    left = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
+    right = cv2.cvtColor(right_view(grey, 10, offset=0.5, tilt=0.3), cv2.COLOR_GRAY2BGR)
+    model = model_factory(b=100.0)
+    fitted = DepthEstimator(model, min_network_side=0).predict(left, right)
+    assert fitted.rows_realigned
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("fit_rows ran although a fit was given")
+
+    monkeypatch.setattr(alignment, "fit_rows", no_fit)
+    fixed = DepthEstimator(model, min_network_side=0, align_rows=fitted.rows)
+    again = fixed.predict(left, right)
+    assert again.rows is fitted.rows and again.rows_realigned and "rows" in again.timings
+    np.testing.assert_array_equal(again.rectified_right, fitted.rectified_right)
+    np.testing.assert_array_equal(again.disparity, fitted.disparity)
+    # A fit that moves nothing (under 0.1 px) is carried but not applied.
+    small = RowFit(offset_px=0.05, tilt_px=0.0, stretch_px=0.0, width=320, height=256, inliers=50, residual_px=0.1)
+    r = DepthEstimator(model, min_network_side=0, align_rows=small).predict(left, right)
+    assert r.rows is small and not r.rows_realigned
+    np.testing.assert_array_equal(r.rectified_right, right)
+
+
+def test_a_given_row_fit_of_another_size_or_a_wrong_type_is_refused(model_factory, tmp_path):
+    grey = texture(256, 320, seed=10)
+    cv2.imwrite(str(tmp_path / "l.png"), grey)
+    cv2.imwrite(str(tmp_path / "r.png"), grey)
+    fit = RowFit(offset_px=0.5, tilt_px=0.0, stretch_px=0.0, width=640, height=512, inliers=50, residual_px=0.1)
+    model = model_factory()
+    with pytest.raises(ImageError, match=r"l\.png.*images are 320x256 but the row fit given as align_rows is for "
+                                         r"640x512"):
+        DepthEstimator(model, align_rows=fit).predict(tmp_path / "l.png", tmp_path / "r.png")
+    with pytest.raises(ValueError, match="align_rows must be True, False or a RowFit"):
+        DepthEstimator(model, align_rows=fit.as_dict())
+    assert DepthEstimator(model, align_rows=np.bool_(False)).align_rows is False
 
 
 def test_cli_json_reports_the_rows(model_factory, tmp_path):
