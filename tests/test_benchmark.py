@@ -160,3 +160,26 @@ def test_openvino_rows_follow_what_is_installed(monkeypatch):
     monkeypatch.undo()
     pytest.importorskip("openvino")
     assert openvino_rows()[0] == ("openvino", "ov-fp32")
+
+
+def test_bench_pair_is_one_its_calibration_rectifies(shared_data):
+    """The SCARED frames go with their own calibration, scaled: rectified, the rows agree and the views are in order
+    (with a made-up calibration they came out 'swapped' and 12 % valid)."""
+    from rresm_infer.alignment import check_alignment
+    from rresm_infer.calibration import read_calibration
+    from rresm_infer.rectification import StereoRectifier
+    from rresm_infer.tools.benchmark import bench_calibration, bench_pair
+
+    full = read_calibration(shared_data / "scared_d1k1_raw_rectified" / "endoscope_calibration_RECONSTRUCTED.yaml")
+    for w, h in ((640, 512), (320, 256)):
+        calibration = bench_calibration(w, h)
+        s = w / 1280
+        # A pixel centre at x in the full frame is at (x + 0.5) s - 0.5 in the resized one.
+        assert calibration.K1[0, 0] == pytest.approx(full.K1[0, 0] * s)
+        assert calibration.K2[0, 2] == pytest.approx((full.K2[0, 2] + 0.5) * s - 0.5)
+        np.testing.assert_array_equal(calibration.T, full.T)
+        left, right = bench_pair(w, h)
+        rect = StereoRectifier(calibration, (w, h))
+        left_r, right_r = rect.rectify(left, right)
+        check = check_alignment(left_r, right_r, rect.valid_left(), rectifier=rect)
+        assert check.warnings() == () and check.median_dx_px > 5 and check.median_abs_dy_px < 1.0

@@ -141,10 +141,34 @@ def matmul_gflops(n: int = MATMUL_N) -> float:
 # ---------------------------------------------------------------------------------------------------- inputs
 
 
-def bench_calibration(width: int, height: int):
-    """A plausible stereo endoscope calibration for this size (f = 0.8 w, 4.2 mm baseline, slight distortion)."""
-    from ..calibration import StereoCalibration
+# SCARED dataset 1 keyframe 1 as recorded (1280 x 1024) and its calibration, where the data folder is beside the
+# checkout: tissue for SGBM's content-dependent time, and a pair its own calibration rectifies.
+_SCARED = Path(__file__).resolve().parents[3] / "shared" / "data" / "scared_d1k1_raw_rectified"
+_SCARED_CALIBRATION = "endoscope_calibration_RECONSTRUCTED.yaml"
+_SCARED_SIZE = (1280, 1024)
 
+
+def _scared_frames() -> tuple[np.ndarray, np.ndarray] | None:
+    images = [cv2.imread(str(_SCARED / "raw" / f"{s}_Image.png")) for s in ("Left", "Right")]
+    if any(i is None for i in images) or not (_SCARED / _SCARED_CALIBRATION).is_file():
+        return None
+    return images[0], images[1]
+
+
+def bench_calibration(width: int, height: int):
+    """SCARED's calibration scaled to this size where its frames are the pair (:func:`bench_pair`); else a plausible
+    stereo endoscope (f = 0.8 w, 4.2 mm baseline, slight distortion)."""
+    from dataclasses import replace
+
+    from ..calibration import StereoCalibration, read_calibration
+
+    if _scared_frames() is not None:
+        scared = read_calibration(_SCARED / _SCARED_CALIBRATION)
+        # Pixel centres scale about (-0.5, -0.5): x' = (x + 0.5) s - 0.5.
+        sx, sy = width / _SCARED_SIZE[0], height / _SCARED_SIZE[1]
+        to_size = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+        return replace(scared, K1=to_size @ scared.K1, K2=to_size @ scared.K2, image_size=(width, height),
+                       source="benchmark (SCARED d1k1, scaled)")
     f = 0.8 * width
     K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
     R, _ = cv2.Rodrigues(np.array([0.002, -0.003, 0.001]))
@@ -159,10 +183,9 @@ def bench_pair(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
 
     Network latency does not depend on content; SGBM's does a little, so real tissue is used where available.
     """
-    folder = Path(__file__).resolve().parents[3] / "shared" / "data" / "scared_d1k1_raw_rectified" / "raw"
-    images = [cv2.imread(str(folder / f"{s}_Image.png")) for s in ("Left", "Right")]
-    if all(i is not None for i in images):
-        return tuple(cv2.resize(i, (width, height), interpolation=cv2.INTER_AREA) for i in images)  # type: ignore
+    frames = _scared_frames()
+    if frames is not None:
+        return tuple(cv2.resize(i, (width, height), interpolation=cv2.INTER_AREA) for i in frames)  # type: ignore
     rng = np.random.default_rng(0)
     tex = cv2.GaussianBlur(rng.integers(0, 255, (height, width + 32, 3), dtype=np.uint8), (5, 5), 0)
     return np.ascontiguousarray(tex[:, 16 : 16 + width]), np.ascontiguousarray(tex[:, :width])
