@@ -131,47 +131,21 @@ def quantize_file(
     """
     onnx = require_onnx()
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
-    from onnxruntime.quantization.shape_inference import quant_pre_process
-
-    from .optimize import (DEPTH_CONCAT_SUFFIX, DEPTH_TAP_SUFFIX, SUBPIXEL_MARK, optimize_model,
-                           rewrite_conv3d_depth_concat)
 
     if calibration not in CALIBRATIONS:
         raise ValueError(f"unknown calibration {calibration!r}; known: {', '.join(CALIBRATIONS)}")
     method_name, calib_options = CALIBRATIONS[calibration]
-    method = getattr(CalibrationMethod, method_name)
     feeds = list(calibration_pairs(pairs, *size))
     with tempfile.TemporaryDirectory() as tmp:
-        # Shape inference and the basic fusions first (Conv+BN folded), as onnxruntime recommends: ranges are then
-        # taken on the tensors that will actually be quantised.
-        pre, rewritten = Path(tmp) / "pre.onnx", Path(tmp) / "rewritten.onnx"
-        # The float rewrites first (a no-op on a graph the export or rresm_infer.tools.optimize already rewrote).
-        onnx.save(optimize_model(onnx.load(str(src)))[0], str(rewritten))
-        quant_pre_process(str(rewritten), str(pre), skip_symbolic_shape=True)
-        graph = onnx.load(str(pre))
-        stacked = 0
-        if depth_concat_max_in:
-            graph, stacked = rewrite_conv3d_depth_concat(graph, depth_concat_max_in)
-        for i, node in enumerate(graph.graph.node):  # exclusion goes by node name: every node needs one
-            node.name = node.name or f"{node.op_type}_{i}"
-        onnx.save(graph, str(pre))
-        stacking = [n.name for n in graph.graph.node
-                    if (n.op_type == "Slice" and DEPTH_TAP_SUFFIX in n.name) or n.name.endswith(DEPTH_CONCAT_SUFFIX)]
-        # The sub-pixel interleave after a quantised Conv (Reshape, Transpose, DepthToSpace: pure data movement, the
-        # quantiser gives them their input's scale) runs on uint8 and dequantises once, after it.
-        interleave = [n.name for n in graph.graph.node
-                      if SUBPIXEL_MARK in n.name and n.op_type in ("Reshape", "Transpose", "DepthToSpace")]
-        kept_float = narrow_convs(graph, min_out_channels)
-        kept_float += [n for n in pointwise_into_float(graph, op_types, {*stacking, *interleave}) if n not in kept_float]
-        kept_float += [n.name for n in graph.graph.node
-                       if n.op_type == "Conv" and n.name not in kept_float and any(k in n.name for k in keep_float)]
-        chosen = [n.name for n in graph.graph.node if n.op_type in op_types and n.name not in kept_float]
-        chosen += stacking + interleave
+        pre = Path(tmp) / "pre.onnx"
+        graph, stacked = _prepared_graph(src, pre, depth_concat_max_in)
+        chosen, kept_float = _node_choice(graph, op_types, min_out_channels, keep_float)
         moved = {"Slice", "Concat", "Reshape", "Transpose", "DepthToSpace"}
         quantize_static(
             str(pre), str(dst), _Reader(feeds),
             quant_format=QuantFormat.QDQ, op_types_to_quantize=sorted({*op_types, *moved}), per_channel=True,
-            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, calibrate_method=method,
+            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+            calibrate_method=getattr(CalibrationMethod, method_name),
             extra_options={"ActivationSymmetric": False, "WeightSymmetric": True, **calib_options},
             nodes_to_exclude=kept_float,
             nodes_to_quantize=chosen,
@@ -179,14 +153,64 @@ def quantize_file(
     model = onnx.load(str(dst))
     stacked_uint8 = stack_depth_taps_in_uint8(model)
     shapes_from_codes(model)
+    _set_metadata(model, src, {
+        "precision": "int8-qdq", "quantized_ops": ",".join(op_types),
+        "calibration": f"{calibration}, {pairs} synthetic pairs {size[0]}x{size[1]}",
+        "float_convs": str(len(kept_float)), "keep_float": ",".join(keep_float),
+        "depth_stacked_convs": f"{stacked} ({stacked_uint8} on uint8)"})
+    onnx.save(model, str(dst))
+
+
+def _prepared_graph(src: str | Path, pre: Path, depth_concat_max_in: int) -> tuple[onnx.ModelProto, int]:
+    """``src`` as the quantiser should see it, also saved to ``pre``: the float rewrites, shape inference and the
+    basic fusions (Conv+BN folded, as onnxruntime recommends: ranges are then taken on the tensors that will be
+    quantised), the depth-tap stacking, and a name for every node (exclusion goes by name); and how many 3-D Convs
+    were stacked."""
+    onnx = require_onnx()
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    from .optimize import optimize_model, rewrite_conv3d_depth_concat
+
+    rewritten = pre.with_name("rewritten.onnx")
+    # A no-op on a graph the export or rresm_infer.tools.optimize already rewrote.
+    onnx.save(optimize_model(onnx.load(str(src)))[0], str(rewritten))
+    quant_pre_process(str(rewritten), str(pre), skip_symbolic_shape=True)
+    graph = onnx.load(str(pre))
+    stacked = 0
+    if depth_concat_max_in:
+        graph, stacked = rewrite_conv3d_depth_concat(graph, depth_concat_max_in)
+    for i, node in enumerate(graph.graph.node):
+        node.name = node.name or f"{node.op_type}_{i}"
+    onnx.save(graph, str(pre))
+    return graph, stacked
+
+
+def _node_choice(graph: onnx.ModelProto, op_types: tuple[str, ...], min_out_channels: int,
+                 keep_float: tuple[str, ...]) -> tuple[list[str], list[str]]:
+    """(nodes to quantise, Convs kept float) of a prepared graph, by name."""
+    from .optimize import DEPTH_CONCAT_SUFFIX, DEPTH_TAP_SUFFIX, SUBPIXEL_MARK
+
+    stacking = [n.name for n in graph.graph.node
+                if (n.op_type == "Slice" and DEPTH_TAP_SUFFIX in n.name) or n.name.endswith(DEPTH_CONCAT_SUFFIX)]
+    # The sub-pixel interleave after a quantised Conv (Reshape, Transpose, DepthToSpace: pure data movement, the
+    # quantiser gives them their input's scale) runs on uint8 and dequantises once, after it.
+    interleave = [n.name for n in graph.graph.node
+                  if SUBPIXEL_MARK in n.name and n.op_type in ("Reshape", "Transpose", "DepthToSpace")]
+    kept_float = narrow_convs(graph, min_out_channels)
+    kept_float += [n for n in pointwise_into_float(graph, op_types, {*stacking, *interleave}) if n not in kept_float]
+    kept_float += [n.name for n in graph.graph.node
+                   if n.op_type == "Conv" and n.name not in kept_float and any(k in n.name for k in keep_float)]
+    chosen = [n.name for n in graph.graph.node if n.op_type in op_types and n.name not in kept_float]
+    return chosen + stacking + interleave, kept_float
+
+
+def _set_metadata(model: onnx.ModelProto, src: str | Path, added: dict[str, str]) -> None:
+    """``src``'s metadata (the runtime's contract: normalisation, names, sizes) with ``added`` over it."""
+    onnx = require_onnx()
     source = {p.key: p.value for p in onnx.load(str(src), load_external_data=False).metadata_props}
     del model.metadata_props[:]
-    for key, value in {**source, "precision": "int8-qdq", "quantized_ops": ",".join(op_types),
-                       "calibration": f"{calibration}, {pairs} synthetic pairs {size[0]}x{size[1]}",
-                       "float_convs": str(len(kept_float)), "keep_float": ",".join(keep_float),
-                       "depth_stacked_convs": f"{stacked} ({stacked_uint8} on uint8)"}.items():
+    for key, value in {**source, **added}.items():
         model.metadata_props.append(onnx.StringStringEntryProto(key=key, value=value))
-    onnx.save(model, str(dst))
 
 
 def stack_depth_taps_in_uint8(model: onnx.ModelProto) -> int:
