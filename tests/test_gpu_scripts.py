@@ -112,9 +112,11 @@ def test_burst_trains_for_its_seconds_and_its_pieces_reassemble(random_small, tm
     checkpoint, _ = random_small
     trained: dict = {}
     out = tmp_path / "out"
+    # No worker processes: on an AMX machine (this project's Intel Xeon) a DataLoader worker's exit, handled by
+    # torch's SIGCHLD handler in this process after earlier tests had used AMX, killed pytest with a kernel SIGSEGV.
     summary = gpu_burst.run(gpu_burst.parse_args(
         ["run", "--checkpoint", str(checkpoint), "--out", str(out), "--minutes", "0.05", "--crop", "64x128",
-         "--batch", "1", "--workers", "1", "--val", "", "--piece-mib", "4", "--half", "--save-every-s", "0"]),
+         "--batch", "1", "--workers", "0", "--val", "", "--piece-mib", "4", "--half", "--save-every-s", "0"]),
         keep=trained)
     assert summary["device"] == "cpu" and summary["steps"] >= 1 and summary["stopped_by"] == "deadline"
     names = sorted(p.name for p in out.iterdir())
