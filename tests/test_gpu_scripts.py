@@ -112,8 +112,9 @@ def test_burst_trains_for_its_seconds_and_its_pieces_reassemble(random_small, tm
     checkpoint, _ = random_small
     trained: dict = {}
     out = tmp_path / "out"
-    # No worker processes: on an AMX machine (this project's Intel Xeon) a DataLoader worker's exit, handled by
-    # torch's SIGCHLD handler in this process after earlier tests had used AMX, killed pytest with a kernel SIGSEGV.
+    # No worker processes: on an AMX machine (this project's Intel Xeon), after earlier tests in this process, the
+    # exit of this run's DataLoader worker was followed by a kernel SIGSEGV (SI_KERNEL, in waitpid) that killed
+    # pytest; the workers are not what this test checks.
     summary = gpu_burst.run(gpu_burst.parse_args(
         ["run", "--checkpoint", str(checkpoint), "--out", str(out), "--minutes", "0.05", "--crop", "64x128",
          "--batch", "1", "--workers", "0", "--val", "", "--piece-mib", "4", "--half", "--save-every-s", "0"]),

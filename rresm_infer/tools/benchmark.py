@@ -148,11 +148,11 @@ _SCARED_CALIBRATION = "endoscope_calibration_RECONSTRUCTED.yaml"
 _SCARED_SIZE = (1280, 1024)
 
 
-def _scared_frames() -> tuple[np.ndarray, np.ndarray] | None:
-    images = [cv2.imread(str(_SCARED / "raw" / f"{s}_Image.png")) for s in ("Left", "Right")]
-    if any(i is None for i in images) or not (_SCARED / _SCARED_CALIBRATION).is_file():
-        return None
-    return images[0], images[1]
+def _scared_views() -> tuple[Path, Path] | None:
+    """SCARED's left and right frame files, where they and the calibration are all present."""
+    views = tuple(_SCARED / "raw" / f"{s}_Image.png" for s in ("Left", "Right"))
+    present = all(v.is_file() for v in views) and (_SCARED / _SCARED_CALIBRATION).is_file()
+    return views if present else None  # type: ignore[return-value]
 
 
 def bench_calibration(width: int, height: int):
@@ -162,7 +162,7 @@ def bench_calibration(width: int, height: int):
 
     from ..calibration import StereoCalibration, read_calibration
 
-    if _scared_frames() is not None:
+    if _scared_views() is not None:
         scared = read_calibration(_SCARED / _SCARED_CALIBRATION)
         # Pixel centres scale about (-0.5, -0.5): x' = (x + 0.5) s - 0.5.
         sx, sy = width / _SCARED_SIZE[0], height / _SCARED_SIZE[1]
@@ -183,9 +183,10 @@ def bench_pair(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
 
     Network latency does not depend on content; SGBM's does a little, so real tissue is used where available.
     """
-    frames = _scared_frames()
-    if frames is not None:
-        return tuple(cv2.resize(i, (width, height), interpolation=cv2.INTER_AREA) for i in frames)  # type: ignore
+    views = _scared_views()
+    frames = [cv2.imread(str(v)) for v in views] if views is not None else []
+    if frames and all(f is not None for f in frames):
+        return tuple(cv2.resize(f, (width, height), interpolation=cv2.INTER_AREA) for f in frames)  # type: ignore
     rng = np.random.default_rng(0)
     tex = cv2.GaussianBlur(rng.integers(0, 255, (height, width + 32, 3), dtype=np.uint8), (5, 5), 0)
     return np.ascontiguousarray(tex[:, 16 : 16 + width]), np.ascontiguousarray(tex[:, :width])
