@@ -54,9 +54,9 @@ MAX_MIN_NETWORK_SIDE = 8192
 # Depth PNGs store round(mm * 256) in uint16: anything above this is written as 0 (unknown).
 PNG_MAX_DEPTH_MM = 65535 / PNG_SCALE
 # Pixels whose network confidence (graph output ``confidence``, metadata ``confidence_definition``) is below this
-# are not valid. Measured with the shipped graph (11,850 steps, rows re-aligned) on the four shared real GT frames
-# (Middlebury Motorcycle, Teddy, Cones, KITTI 000005): 0.8 drops 7.7-11.4 % of their GT pixels, 45-60 % of the
-# dropped with an error over 3 px; the EPE of what stays is 0.68-0.77 of the whole.
+# are not valid. Measured with the shipped graph (14,325 steps, rows re-aligned) on the four shared real GT frames
+# (Middlebury Motorcycle, Teddy, Cones, KITTI 000005): 0.8 drops 7.7-12.0 % of their GT pixels, 46-59 % of the
+# dropped with an error over 3 px; the EPE of what stays is 0.68-0.76 of the whole.
 DEFAULT_MIN_CONFIDENCE = 0.8
 
 
