@@ -93,8 +93,8 @@ def test_shipped_model_matches_onnxruntime_on_the_sample():
 
 def test_real_pairs_change_by_runtime(shared_data):
     """The README's precision figures: OpenVINO f32 equals onnxruntime on the real pairs; bf16 moves them by
-    0.030 px on Middlebury and 0.057 px on SCARED d1k1 (the 11,850-step graph; 0.065 / 0.133 on the 5500-step one
-    before its regression tail was carried centred on its mean), within issue 5's 0.1 px."""
+    0.033 px on Middlebury and 0.056 px on SCARED d1k1 (the 14,325-step weights; 0.065 / 0.133 on the 5500-step
+    ones before the regression tail was carried centred on its mean), within issue 5's 0.1 px."""
     from rresm_infer.session import default_model_path
     from rresm_infer.tools.quantize import disparity_change
 
