@@ -1,6 +1,6 @@
 """Embed the estimator in a stereo video loop and print frames per second.
 
-    python examples/video_loop.py rgb.mp4 --calib endoscope_calibration.yaml --stacked vertical [--scale 0.5]
+    python examples/video_loop.py rgb.mp4 --calib endoscope_calibration.yaml --stacked vertical [--preset fast]
     python examples/video_loop.py left.avi right.avi --calib cam.yaml
 
 Without a video at hand, ``--demo N`` writes a short side-by-side clip from the shipped sample pair and plays it.
@@ -41,16 +41,22 @@ def main() -> int:
     p.add_argument("--calib", default=None)
     p.add_argument("--stacked", choices=("vertical", "horizontal"), default=None)
     p.add_argument("--model", default=None, help="ONNX model (default: the installed one)")
-    p.add_argument("--scale", type=float, default=1.0)
+    p.add_argument("--preset", choices=("fast", "balanced", "full"), default=None,
+                   help="speed preset (default: the estimator's, balanced)")
+    p.add_argument("--latency-ms", type=float, default=None, help="instead of --preset: a time budget per frame")
     p.add_argument("--demo", type=int, default=0, metavar="N", help="play an N-frame clip made from the sample")
     args = p.parse_args()
+    if not args.demo and len(args.video) not in (1, 2):
+        print("video_loop: error: give one stacked video (with --stacked), a left and a right video, or --demo N",
+              file=sys.stderr)
+        return 2
     with tempfile.TemporaryDirectory() as tmp:
         if args.demo:
             sources, stacked, calib = [demo_video(args.demo, Path(tmp))], "horizontal", str(SAMPLE / "endoscope_calibration.yaml")
         else:
             sources, stacked, calib = args.video, args.stacked, args.calib
         try:
-            estimator = DepthEstimator(args.model, calib, scale=args.scale, warmup=False)
+            estimator = DepthEstimator(args.model, calib, preset=args.preset, latency_ms=args.latency_ms)
             times = []
             for index, left, right in iter_stereo_video(*sources, stacked=stacked):
                 t0 = time.perf_counter()
@@ -64,7 +70,8 @@ def main() -> int:
             return 2
     if len(times) > 1:
         steady = statistics.median(times[1:])  # the first frame builds the rectification maps
-        print(f"{len(times)} frames, median {steady * 1000:.0f} ms per frame = {1 / steady:.2f} fps ({', '.join(estimator.providers)})")
+        print(f"{len(times)} frames, median {steady * 1000:.0f} ms per frame = {1 / steady:.2f} fps "
+              f"({', '.join(estimator.providers)}; network {result.network_size[0]}x{result.network_size[1]})")
     return 0
 
 

@@ -233,8 +233,14 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
                    "(fp16, engine cache), or OpenVINO's CPU runtime in f32 / bf16 (pip install 'rresm-infer[openvino]').")
 @click.option("--alpha", type=float, default=-1.0, show_default=True, callback=check_alpha,
               help="stereoRectify alpha (-1, or 0..1).")
-@click.option("--scale", type=click.FloatRange(0, 1, min_open=True), default=1.0, show_default=True,
-              help="Run the network at this fraction of the resolution.")
+@click.option("--preset", type=click.Choice(["fast", "balanced", "full"]), default=None,
+              help="Speed: the network on a smaller copy of the pair (fast, balanced), its disparity refined up to "
+                   "the input size, or at the input's own size (full, the most exact).  [default: balanced]")
+@click.option("--latency-ms", type=click.FloatRange(0, min_open=True), default=None, metavar="MS",
+              help="Instead of --preset: the largest network whose measured time per pair on this machine fits "
+                   "MS (measured once per image size, before the first pair).")
+@click.option("--scale", type=click.FloatRange(0, 1, min_open=True), default=None,
+              help="Instead of --preset: run the network at this fraction of the resolution, refined up to it.")
 @click.option("--focal-px", type=float,
               help="Focal length (px) of already-rectified inputs, for depth without --calib.")
 @click.option("--baseline-mm", type=float, help="Baseline (mm) of already-rectified inputs, with --focal-px.")
@@ -265,7 +271,7 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
               help="Where the network's disparities (99th percentile) fall below PX, run the pair again enlarged "
                    "(at most 1.5x) so that they reach it: slower, more exact on small disparities (70 was "
                    "measured, docs/accuracy.md).  [default: off]")
-def main(left, right, calib, output, model, provider, alpha, scale, focal_px, baseline_mm, doffs_px, as_json,
+def main(left, right, calib, output, model, provider, alpha, preset, latency_ms, scale, focal_px, baseline_mm, doffs_px, as_json,
          save_rectified, ply, no_alignment_check, no_align_rows, stacked, max_pixels, min_confidence, min_network_side,
          target_disparity) -> None:
     """Depth in millimetres from a stereo endoscope pair: LEFT RIGHT images, folders of images, or videos.
@@ -287,9 +293,14 @@ def main(left, right, calib, output, model, provider, alpha, scale, focal_px, ba
         raise click.UsageError("--doffs-px needs --focal-px and --baseline-mm")
     if calib is not None and focal_px is not None:
         raise click.UsageError("--focal-px/--baseline-mm are for rectified inputs; they conflict with --calib")
+    speed = [name for name, value in (("--preset", preset), ("--latency-ms", latency_ms), ("--scale", scale))
+             if value is not None]
+    if len(speed) > 1:
+        raise click.UsageError(f"give one of --preset, --latency-ms and --scale, not {' and '.join(speed)}")
     total, pairs = collect_pairs(left, right, stacked)
     estimator = DepthEstimator(
-        model=model, calibration=calib, providers=provider, alpha=alpha, scale=scale,
+        model=model, calibration=calib, providers=provider, alpha=alpha, preset=preset, latency_ms=latency_ms,
+        scale=scale,
         focal_px=focal_px, baseline_mm=baseline_mm, doffs_px=doffs_px, alignment_check=not no_alignment_check,
         align_rows=not no_align_rows, max_pixels=max_pixels,
         min_confidence=DEFAULT_MIN_CONFIDENCE if min_confidence is None else min_confidence,

@@ -14,6 +14,7 @@ from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from types import MappingProxyType
 from typing import Mapping
@@ -23,6 +24,7 @@ import numpy as np
 
 from .alignment import AlignmentCheck, RowFit, aligned_right, check_alignment, identical_views_warning
 from .calibration import RectifiedCalibration, StereoCalibration, doffs_problem, geometry_problem, read_calibration
+from .cascade import DEFAULT_PRESET, LATENCY_LADDER, PRESETS, Preset, budget_size, check_preset, pyramid, refine_up
 from .depth import depth_and_valid, image_evidence, points_from_disparity, q_matrix, valid_disparity
 from .errors import CalibrationError, ImageError, InferenceError
 from .formats import PNG_SCALE
@@ -96,6 +98,8 @@ class StereoResult:
     doffs_px: float = 0.0  # x-difference of the rectified principal points (Middlebury's doffs); 0 once rectified
     rows: RowFit | None = None  # the rows' fitted vertical offset; None with align_rows=False or too few features
     rows_realigned: bool = False  # whether rectified_right (what the network saw) was resampled by ``rows``
+    preset: str | None = None  # the speed preset that chose network_size; None for an explicit scale
+    levels: tuple[tuple[int, int], ...] = ()  # (width, height) of each refinement level above the network, if any
     _rectifier: StereoRectifier | None = field(default=None, repr=False)
 
     def depth_original(self) -> np.ndarray | None:
@@ -131,7 +135,9 @@ class DepthEstimator:
             ``RectifiedCalibration``; None: the inputs are rectified already.
         providers: "auto", "cpu", "cuda", "tensorrt", "openvino", "openvino-bf16", or onnxruntime provider names.
         alpha: ``cv2.stereoRectify``'s alpha: -1 OpenCV's default scaling, 0 crop, 1 keep every pixel.
-        scale: run the network at this fraction of the input, in (0, 1] (a request for speed).
+        preset: "fast", "balanced" (the default) or "full": how many pixels the network runs at (below).
+        scale: instead of a preset, run the network at this fraction of the input, in (0, 1].
+        latency_ms: instead of a preset, the largest network size whose measured time per pair fits (below).
         color_order: "BGR" (OpenCV's) or "RGB": the order of the arrays passed in and of the images returned.
         warmup, warmup_size: run the network once at construction (below).
         focal_px, baseline_mm, doffs_px: the geometry of rectified inputs without a calibration (below).
@@ -144,6 +150,17 @@ class DepthEstimator:
         min_confidence: ``valid`` also needs the network's confidence at least this (below).
         min_network_side: enlarge inputs whose shorter side is under this for the network (below).
         target_disparity: run pairs with small disparities again, enlarged (below).
+
+    Speed (one of ``preset``, ``scale`` and ``latency_ms``; none given: ``preset="balanced"``): the network's time
+    grows with its pixels, so the presets run it on a smaller copy of the pair and bring its disparity up to the
+    input with the graph's own photometric refinement at each level of a pyramid (``cascade.py``), edge-snapped at
+    the last level up to 640 x 512. ``"full"`` runs the network at the input's size (the most exact, the slowest);
+    ``"balanced"`` at up to 640 x 384 pixels' worth; ``"fast"`` at 160 x 128, refined up to 480 x 384 and resized
+    from there. ``scale`` runs it at that fraction of the input and refines up the same way. ``latency_ms`` picks
+    the largest of ``cascade.LATENCY_LADDER`` whose measured time per pair (the whole ``predict``, on a synthetic
+    pair of the input's size, before the first pair or at ``warmup``) fits, and keeps it for every later pair of
+    that size. ``result.network_size`` and ``result.levels`` say what ran, ``result.preset`` which preset; the
+    confidence of a refined result is the network's, upsampled, times the last level's photometric agreement.
 
     ``alignment_check`` (default on, a few ms per pair) measures the vertical misalignment of the rectified pair
     and adds a warning to the result (and the log) when the rows disagree: the calibration does not fit the images.
@@ -202,7 +219,7 @@ class DepthEstimator:
         calibration: str | Path | StereoCalibration | None = None,
         providers: str | Sequence[str] = "auto",
         alpha: float = -1.0,
-        scale: float = 1.0,
+        scale: float | None = None,
         color_order: str = "BGR",
         warmup: bool = False,
         *,
@@ -220,6 +237,8 @@ class DepthEstimator:
         min_confidence: float = DEFAULT_MIN_CONFIDENCE,
         min_network_side: int | None = None,
         target_disparity: float | None = None,
+        preset: str | None = None,
+        latency_ms: float | None = None,
     ) -> None:
         if min_network_side is not None and (isinstance(min_network_side, bool) or min_network_side < 0
                                              or not isinstance(min_network_side, (int, np.integer))):
@@ -238,9 +257,10 @@ class DepthEstimator:
         self.align_rows = True if isinstance(align_rows, RowFit) else bool(align_rows)
         self.fixed_rows: RowFit | None = align_rows if isinstance(align_rows, RowFit) else None
         self.color_order = check_color_order(color_order)
-        if not (0 < scale <= 1):
-            raise ValueError(f"scale must be in (0, 1], got {scale}")
-        self.scale = float(scale)
+        self.preset = _speed_choice(preset, scale, latency_ms)
+        self.scale = 1.0 if scale is None else float(scale)
+        self.latency_ms = None if latency_ms is None else float(latency_ms)
+        self._latency_budgets: dict[tuple[int, int], Preset] = {}  # (w, h) -> what latency_ms chose, once measured
         self.alpha = float(alpha)
         if calibration is not None and not isinstance(calibration, (StereoCalibration, RectifiedCalibration)):
             calibration = read_calibration(calibration)
@@ -258,6 +278,7 @@ class DepthEstimator:
         self.min_network_side = model_min_side(self.session) if min_network_side is None else int(min_network_side)
         self._rectifiers: OrderedDict[tuple[int, int], StereoRectifier] = OrderedDict()  # LRU, bounded
         self._lock = threading.Lock()
+        self._latency_lock = threading.Lock()  # apart: the measurement's pairs take ``_lock`` for their maps
         if warmup_size is not None or (warmup and self._image_size is not None):
             self.warmup(warmup_size)
         elif warmup:
@@ -322,11 +343,21 @@ class DepthEstimator:
 
     def predict(self, left: ImageSource, right: ImageSource) -> StereoResult:
         """Disparity, depth and validity of one pair; each view is a file path or a uint8/uint16 image array."""
-        timings: dict[str, float] = {}
         left_img, right_img = self._load(left, right)
         h, w = left_img.shape[:2]
-        net_size = self.network_size(w, h)
-        warnings = _input_warnings(left_img, right_img, net_size, self.scale)
+        result = self._predict(left_img, right_img, self.network_size(w, h), self._preset(w, h))
+        for message in result.warnings:
+            log.warning("%s: %s", left if not isinstance(left, np.ndarray) else "pair", message)
+        return result
+
+    def _predict(self, left_img: np.ndarray, right_img: np.ndarray, net_size: tuple[int, int],
+                 preset: Preset) -> StereoResult:
+        """``predict`` of a loaded pair with the network at ``net_size`` (width, height), refined up to the input as
+        ``preset`` says (``cascade.pyramid``, ``cascade.refine_up``)."""
+        timings: dict[str, float] = {}
+        h, w = left_img.shape[:2]
+        levels = pyramid(net_size, (w, h), preset.refine_pixels)
+        warnings = _input_warnings(left_img, right_img, net_size, self.scale, cascade=bool(levels))
         with _timed(timings, "rectify"):
             rect, left_r, right_r = self._rectify(left_img, right_img)
         window = rect.valid_left() if rect is not None else None
@@ -341,8 +372,12 @@ class DepthEstimator:
         raw = self._run_at(left_r, right_r, net_size, timings)
         if self.target_disparity is not None:
             raw, net_size = self._second_pass(left_r, right_r, raw, net_size, timings)
-        with _timed(timings, "depth"):
+            levels = pyramid(net_size, (w, h), preset.refine_pixels)
+        if levels:
+            disparity, confidence = self._refined_up(left_r, right_r, raw, levels, preset.snap_pixels, timings)
+        else:
             disparity, confidence = self._input_resolution(raw, (w, h))
+        with _timed(timings, "depth"):
             # max_disparity is in network pixels; at input resolution it grows with the same width ratio.
             max_disp = self.session.max_disparity * (w / net_size[0])
             valid = valid_disparity(disparity, max_disp, content)
@@ -353,9 +388,6 @@ class DepthEstimator:
             if focal is not None:
                 depth, valid = depth_and_valid(disparity, focal, baseline, valid, doffs)
             warnings += _output_warnings(disparity, depth, valid, content, max_disp, focal, baseline, doffs)
-        for message in warnings:
-            log.warning("%s: %s", left if not isinstance(left, np.ndarray) else "pair", message)
-
         return StereoResult(
             disparity=_frozen(disparity.astype(np.float32, copy=False)),
             depth=_frozen(depth),
@@ -375,6 +407,8 @@ class DepthEstimator:
             doffs_px=doffs,
             rows=rows,
             rows_realigned=realigned,
+            preset=self.preset,
+            levels=levels,
             _rectifier=rect,
         )
 
@@ -389,6 +423,47 @@ class DepthEstimator:
             log.info("rows re-aligned: the right view moved %+.2f px at the centre (tilt %+.2f, stretch %+.2f px "
                      "across the image; %d features)", rows.offset_px, rows.tilt_px, rows.stretch_px, rows.inliers)
         return rows, realigned
+
+    def _latency_preset(self, width: int, height: int) -> Preset:
+        """The network pixels ``latency_ms`` allows at this input size: measured once per size, on a textured
+        synthetic pair through the whole ``predict``, the ladder climbed from its smallest rung until one is too
+        slow; kept for every later pair of that size (a video does not change its network between frames)."""
+        key = (width, height)
+        with self._latency_lock:
+            if key not in self._latency_budgets:
+                self._latency_budgets[key] = self._measure_latency(width, height)
+            return self._latency_budgets[key]
+
+    def remeasure_latency(self, image_size: tuple[int, int] | None = None) -> None:
+        """Forget what ``latency_ms`` chose for this (height, width), or for every size: the next pair of that size
+        measures again (after the machine's load changed, say). Without ``latency_ms`` there is nothing to forget."""
+        with self._latency_lock:
+            if image_size is None:
+                self._latency_budgets.clear()
+            else:
+                self._latency_budgets.pop((int(image_size[1]), int(image_size[0])), None)
+
+    def _measure_latency(self, width: int, height: int) -> Preset:
+        left, right = _textured_pair(width, height)
+        full = network_size(width, height, 1.0, self.min_network_side)
+        chosen = LATENCY_LADDER[0]
+        for rung in LATENCY_LADDER:
+            size = budget_size(full, rung.network_pixels)
+            run = partial(self._predict, left, right, size, rung)
+            run()  # the first run at a shape pays onnxruntime's set-up
+            start = time.perf_counter()
+            run()
+            ms = (time.perf_counter() - start) * 1e3
+            log.info("latency: %dx%d network for %dx%d pairs takes %.0f ms", *size, width, height, ms)
+            if ms > self.latency_ms:  # type: ignore[operator]
+                break
+            chosen = rung
+            if size == full:
+                break  # already the full network
+        if chosen == LATENCY_LADDER[0] and ms > self.latency_ms:  # type: ignore[operator]
+            log.warning("latency_ms %g: even the smallest network takes %.0f ms per %dx%d pair; using it",
+                        self.latency_ms, ms, width, height)
+        return chosen
 
     def _load(self, left: ImageSource, right: ImageSource) -> tuple[np.ndarray, np.ndarray]:
         """Both views decoded in the estimator's colour order, checked against each other and the calibration."""
@@ -448,6 +523,20 @@ class DepthEstimator:
                  self.target_disparity, *net_size, *size, factor)
         return self._run_at(left, right, size, timings), size
 
+    def _refined_up(self, left: np.ndarray, right: np.ndarray, raw: tuple[np.ndarray, np.ndarray | None],
+                    levels: tuple[tuple[int, int], ...], snap_pixels: int, timings: dict[str, float],
+                    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The network's (disparity, confidence or None) refined up the pyramid ``levels`` to the input's size
+        (``cascade.refine_up``). The confidence is the network's, upsampled, times the last level's photometric
+        agreement: the views are checked again where the disparity was last moved."""
+        raw_disparity, raw_confidence = raw
+        cascaded = refine_up(left, right, raw_disparity, levels, timings, color_order=self.color_order,
+                             snap_pixels=snap_pixels)
+        if raw_confidence is None:
+            return cascaded.disparity, None
+        size = (left.shape[1], left.shape[0])
+        return cascaded.disparity, resize_confidence(raw_confidence, size) * cascaded.agreement
+
     @staticmethod
     def _input_resolution(raw: tuple[np.ndarray, np.ndarray | None],
                           size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray | None]:
@@ -459,8 +548,17 @@ class DepthEstimator:
         return disparity, resize_confidence(raw_confidence, size)
 
     def network_size(self, width: int, height: int) -> tuple[int, int]:
-        """(width, height) the network runs at for input images of ``width`` x ``height``."""
-        return network_size(width, height, self.scale, self.min_network_side)
+        """(width, height) the network runs at for input images of ``width`` x ``height``: the input (enlarged
+        where small, ``min_network_side``) times ``scale``, or shrunk to the preset's or the latency's pixels."""
+        return budget_size(network_size(width, height, self.scale, self.min_network_side),
+                           self._preset(width, height).network_pixels)
+
+    def _preset(self, width: int, height: int) -> Preset:
+        """The preset in force for this input size: the named one, the latency budget's choice, or (an explicit
+        ``scale``) no bound on the network and every level refined."""
+        if self.latency_ms is not None:
+            return self._latency_preset(width, height)
+        return Preset(None) if self.preset is None else PRESETS[self.preset]
 
     def _finite(self, net_map: np.ndarray, what: str) -> np.ndarray:
         """The network's map, or an InferenceError naming the model where any value is NaN or infinite."""
@@ -487,6 +585,34 @@ class DepthEstimator:
         """uint8 H x W x 3 (estimator order) -> float32 1 x 3 x h x w RGB in [0, 1]."""
         rgb = convert_color_order(resize_image(image, size), self.color_order, "RGB")
         return (np.transpose(rgb, (2, 0, 1))[None].astype(np.float32)) / np.float32(255.0)
+
+
+def _speed_choice(preset: str | None, scale: float | None, latency_ms: float | None) -> str | None:
+    """The preset of the one speed request among ``preset``, ``scale`` and ``latency_ms``: none given is the
+    default preset; a scale or a latency is no preset (None)."""
+    given = [name for name, value in (("preset", preset), ("scale", scale), ("latency_ms", latency_ms))
+             if value is not None]
+    if len(given) > 1:
+        raise ValueError(f"give one of preset, scale and latency_ms, not {' and '.join(given)}")
+    if scale is not None and not (isinstance(scale, (int, float, np.number)) and 0 < scale <= 1):
+        raise ValueError(f"scale must be in (0, 1], got {scale!r}")
+    if latency_ms is not None and not (isinstance(latency_ms, (int, float, np.number))
+                                       and not isinstance(latency_ms, bool) and 0 < latency_ms < float("inf")):
+        raise ValueError(f"latency_ms must be a positive number of milliseconds, got {latency_ms!r}")
+    if not given:
+        return DEFAULT_PRESET
+    return None if preset is None else check_preset(preset)
+
+
+def _textured_pair(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """A BGR pair of smoothed noise, the right view the left moved 16 px: the latency measurement's input, textured
+    so that the row fit and the refinement take their usual paths."""
+    rng = np.random.default_rng(0)
+    noise = cv2.GaussianBlur(rng.random((height, width + 16)).astype(np.float32), (0, 0), 2.0)
+    grey = cv2.normalize(noise, None, 40, 215, cv2.NORM_MINMAX).astype(np.uint8)
+    left, right = grey[:, 16:], grey[:, :-16]
+    return (np.ascontiguousarray(np.repeat(left[..., None], 3, 2)),
+            np.ascontiguousarray(np.repeat(right[..., None], 3, 2)))
 
 
 def _rectified_geometry(
@@ -553,10 +679,12 @@ def resize_confidence(confidence: np.ndarray, size: tuple[int, int]) -> np.ndarr
 
 
 def _input_warnings(
-    left: np.ndarray, right: np.ndarray, net_size: tuple[int, int], scale: float
+    left: np.ndarray, right: np.ndarray, net_size: tuple[int, int], scale: float, cascade: bool = False
 ) -> list[str]:
-    """Warnings about the pair itself, before the network runs: the same picture twice, an input too small."""
-    found = [identical_views_warning(left, right), _small_input_warning(left.shape[1], left.shape[0], net_size, scale)]
+    """Warnings about the pair itself, before the network runs: the same picture twice, an input too small (not
+    where the network runs small on purpose and its disparity is refined up to the input: ``cascade``)."""
+    small = None if cascade else _small_input_warning(left.shape[1], left.shape[0], net_size, scale)
+    found = [identical_views_warning(left, right), small]
     return [w for w in found if w is not None]
 
 

@@ -196,6 +196,8 @@ def summary(result: StereoResult) -> dict:
         "depth_mm": depth_statistics(result.depth),
         "mean_confidence": None if result.confidence is None else round(float(result.confidence.mean()), 4),
         "network_size": None if result.network_size is None else list(result.network_size),
+        "preset": result.preset,
+        "refined_levels": [list(size) for size in result.levels],
         "timings_ms": {k: round(v, 3) for k, v in result.timings.items()},
         "providers": list(result.providers),
         "warnings": list(result.warnings),

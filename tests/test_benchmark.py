@@ -21,7 +21,7 @@ def report(tmp_path_factory):
     result = CliRunner().invoke(main, ["--model", str(models / "rresm_default.onnx"), "--previous",
                                        str(models / "rresm_default.onnx"), "--checkpoint",
                                        str(models / "rresm_default.pt"), "--sizes", "64x96,96x128", "--repeats", "3",
-                                       "--json", str(out)])
+                                       "--json", str(out), "--no-accuracy"])
     assert result.exit_code == 0, result.output
     return json.loads(out.read_text()), result.output
 
@@ -34,7 +34,8 @@ def test_json_structure(report):
     # The shipped graph carries the optimize rewrites already (the export applies them): no ort-fp32-opt row.
     from rresm_infer.tools.benchmark import openvino_rows
 
-    assert paths == {"ort-fp32", "ort-fp32:previous", "torch-fp32", "sgbm", *(name for _, name in openvino_rows())}
+    assert paths == {"ort-fp32", "ort-fp32:previous", "balanced", "fast", "torch-fp32", "sgbm",
+                     *(name for _, name in openvino_rows())}
     assert {tuple(r["size"]) for r in data["results"]} == {(64, 96), (96, 128)}
     for r in data["results"]:
         assert set(r["stages_ms"]) == set(STAGES)
@@ -44,7 +45,8 @@ def test_json_structure(report):
             assert r["flops"] is None
         else:
             assert r["flops"] > 1e8 and r["gflops_per_s"] > 0 and 0 < r["fraction_of_matmul"]
-    # Same weights, same graph arithmetic: every network row of a size counts the same FLOPs.
+    # Same weights, same graph arithmetic: every network row of a size counts the same FLOPs (at these sizes the
+    # presets' networks run at the input's own size too).
     for size in ((64, 96), (96, 128)):
         assert len({r["flops"] for r in data["results"] if tuple(r["size"]) == size and r["flops"]}) == 1
 
@@ -118,7 +120,8 @@ def test_opt_row_only_for_a_graph_with_something_to_rewrite(tmp_path):
     plain = tmp_path / "plain.onnx"
     onnx.save(_conv_transpose_model(), str(plain))
     ov = [name for _, name in openvino_rows()]
-    assert [r.name for r in available_rows(plain, None, (), tmp_path, 1)] == ["ort-fp32", "ort-fp32-opt", *ov, "sgbm"]
+    assert [r.name for r in available_rows(plain, None, (), tmp_path, 1)] == ["ort-fp32", "balanced", "fast",
+                                                                            "ort-fp32-opt", *ov, "sgbm"]
 
 
 def test_flops_count_a_subpixel_rewrite_as_its_conv_transpose():
@@ -143,7 +146,7 @@ def test_each_int8_file_gets_its_own_row(tmp_path):
     two = {r.name: r for r in available_rows(model, None, (a, b), tmp_path, 1)}
     ov = [name for _, name in openvino_rows()]
     ov_int8 = ["ov-int8"] if ov else []  # OpenVINO runs the int8 file too, right after its fp32 row
-    assert one == ["ort-fp32", "ort-int8", *ov[:1], *ov_int8, *ov[1:], "sgbm"]  # nothing left to optimise
+    assert one == ["ort-fp32", "balanced", "fast", "ort-int8", *ov[:1], *ov_int8, *ov[1:], "sgbm"]  # nothing to optimise
     assert [n for n in two if n.startswith("ort-int8")] == ["ort-int8:int8", "ort-int8:int8-ff"]
     assert two["ort-int8:int8-ff"].model == str(b)
     if ov:
@@ -183,3 +186,34 @@ def test_bench_pair_is_one_its_calibration_rectifies(shared_data):
         left_r, right_r = rect.rectify(left, right)
         check = check_alignment(left_r, right_r, rect.valid_left(), rectifier=rect)
         assert check.warnings() == () and check.median_dx_px > 5 and check.median_abs_dy_px < 1.0
+
+
+def test_preset_rows_time_their_refinement_and_count_their_own_network():
+    """At 256x320 the fast preset runs the network at 160x128 and refines up: its refine stage is timed, its FLOPs
+    are the smaller network's, and it is faster than the full network in the same rounds (a 4x FLOP gap)."""
+    from rresm_infer.tools.benchmark import RowSpec, run_benchmark
+
+    model = str(Path(__file__).resolve().parents[1] / "models" / "rresm_default.onnx")
+    rows = [RowSpec("ort-fp32", "onnx", model, threads=2), RowSpec("fast", "onnx", model, threads=2, preset="fast")]
+    by_path = {r["path"]: r for r in run_benchmark(rows, ((256, 320),), repeats=1, warmup=0, memory=False)["results"]}
+    full, fast = by_path["ort-fp32"], by_path["fast"]
+    assert full["stages_ms"]["refine"]["median"] == 0.0 < fast["stages_ms"]["refine"]["median"]
+    assert fast["flops"] < 0.4 * full["flops"]
+
+
+def test_accuracy_scores_each_speed_and_sgbm_against_the_gt(tmp_path):
+    """The sample pair as a one-pair disparity set: each row's EPE is its own mean error against disparity_gt."""
+    import shutil
+
+    from rresm_infer.tools.benchmark import RowSpec, accuracy
+
+    sample = Path(__file__).resolve().parents[1] / "examples" / "sample"
+    for sub, name in (("left", "left.png"), ("right", "right.png"), ("disparity", "disparity_gt.png")):
+        (tmp_path / "set" / sub).mkdir(parents=True)
+        shutil.copy(sample / name, tmp_path / "set" / sub / "p.png")
+    model = str(Path(__file__).resolve().parents[1] / "models" / "rresm_default.onnx")
+    rows = [RowSpec("ort-fp32", "onnx", model), RowSpec("fast", "onnx", model, preset="fast"), RowSpec("sgbm", "sgbm")]
+    table = accuracy(rows, (tmp_path / "set",))
+    assert set(table) == {"ort-fp32", "fast", "sgbm"}
+    epe = {name: table[name]["p"] for name in table}
+    assert 0.3 < epe["ort-fp32"] < 0.7 and epe["ort-fp32"] < epe["fast"] < 2.0 and epe["sgbm"] > 0.5, epe

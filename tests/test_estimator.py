@@ -51,7 +51,10 @@ def test_paths_and_arrays_agree(red_model, tmp_path):
 
 
 def test_scale_rescales_disparity(constant_model):
-    r = DepthEstimator(constant_model, scale=0.5, focal_px=500.0, baseline_mm=4.0).predict(image(0), image(1))
+    # Flat views: the refinement up to the input finds no evidence and leaves the network's disparity as it is.
+    flat = np.full((48, 64, 3), 128, np.uint8)
+    r = DepthEstimator(constant_model, scale=0.5, focal_px=500.0, baseline_mm=4.0).predict(flat, flat)
+    assert r.levels == ((64, 48),)
     assert r.disparity.shape == (48, 64)
     np.testing.assert_allclose(r.disparity, 20.0)  # 10 px at half width = 20 px at full width
     np.testing.assert_allclose(r.depth[r.valid], 100.0)
@@ -267,10 +270,10 @@ def test_scared_pipeline_with_constant_disparity(shared_data, model_factory):
     """Real calibration, real frames: d = 42.886 px everywhere must give Z = f*B/d = 4288.6/42.886 = 100 mm."""
     root = shared_data / "scared_d1k1_raw_rectified"
     fb = 1035.033325 * 4.143459  # P1 f and baseline, README values
-    est = DepthEstimator(model_factory(c=21.443), root / "endoscope_calibration_RECONSTRUCTED.yaml", scale=0.5)
+    est = DepthEstimator(model_factory(c=42.886), root / "endoscope_calibration_RECONSTRUCTED.yaml", preset="full")
     r = est.predict(root / "raw" / "Left_Image.png", root / "raw" / "Right_Image.png")
     assert r.disparity.shape == (1024, 1280)
-    np.testing.assert_allclose(r.disparity, 42.886, rtol=1e-6)  # 21.443 network px x width ratio 2
+    np.testing.assert_allclose(r.disparity, 42.886, rtol=1e-6)
     np.testing.assert_allclose(r.depth[r.valid], fb / 42.886, rtol=1e-5)
     assert 0.9 < r.valid.mean() < 0.97  # the alpha=-1 border and the first 43 columns are invalid
     assert r.warnings == ()

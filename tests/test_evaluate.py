@@ -619,7 +619,7 @@ def test_cli_on_the_real_scared_keyframe(tmp_path, constant_model, caplog):
         (kf / name).symlink_to(SCARED_D5K1 / source)
     out = tmp_path / "out"
     result = CliRunner().invoke(main, [str(tmp_path / "data"), "--model", str(constant_model), "--out", str(out),
-                                       "--provider", "cpu"])
+                                       "--provider", "cpu", "--preset", "full"])
     assert result.exit_code == 0, result.output
     methods = json.loads((out / "summary.json").read_text())["methods"]
     assert methods["model"]["gt_coverage"] == pytest.approx(0.554, abs=0.005)  # its README: 55.4 % have GT

@@ -194,16 +194,22 @@ def test_validation_curve_adds_up_step_time(tmp_path):
 
 
 def test_profile_names_every_part_of_the_exported_graph(exported):
-    """The per-node profile's parts, on the graph the exporter writes: every stage found, nothing left over."""
-    from rresm_infer.tools.profile import profile
+    """The per-node profile's parts, on the graph the exporter writes: every stage found, and every node of the
+    graph given a part (counted on the graph's nodes, not on their times, which load reorders)."""
+    import onnx
+
+    from rresm_infer.tools.profile import part_of, profile, unscoped_parts
 
     _, path, _, _ = exported
     p = profile(path, 64, 96, runs=1, threads=1)
     parts = set(p["by_part"])
     assert {"feature net", "cost volume", "3-D hourglass", "mca/mamba2", "regression", "convex upsampling", "hfdo",
             "photometric refinement", "edge snap"} <= parts
-    assert p["by_part"].get("other", {"share": 0.0})["share"] < 0.01
     assert sum(v["ms"] for v in p["by_part"].values()) == pytest.approx(p["kernel_ms"])
+    # Identity and Constant nodes never run: onnxruntime removes or folds them.
+    nodes = [n for n in onnx.load(str(path)).graph.node if n.op_type not in ("Identity", "Constant")]
+    unscoped = unscoped_parts([n.name for n in nodes])
+    assert [n.name for n in nodes if part_of(n.name, n.op_type, unscoped) == "other"] == []
 
 
 def test_unscoped_ops_are_told_apart_by_their_place_in_the_graph():

@@ -126,7 +126,8 @@ def test_motorcycle_calib_txt(shared_data, constant_model):
     z = depth_from_disparity(gt, c.focal_px, c.baseline_mm, ok, c.doffs_px)
     np.testing.assert_allclose(z[ok], 193.001 * 999.421 / (gt[ok].astype(np.float64) + 32.778), rtol=1e-6)
     assert 1000 < float(np.median(z[ok])) < 10000  # the motorcycle stands 2-5 m from the rig
-    r = DepthEstimator(constant_model, calibration=root / "calib.txt").predict(root / "im0.png", root / "im1.png")
+    r = DepthEstimator(constant_model, calibration=root / "calib.txt", preset="full").predict(root / "im0.png",
+                                                                                              root / "im1.png")
     assert r.depth[200, 400] == pytest.approx(193.001 * 999.421 / (10 + 32.778), rel=1e-6)
 
 

@@ -23,7 +23,7 @@ def test_warmup_with_the_scared_yaml_is_left_to_the_first_pair(shared_data, cons
     real = StereoSession.run_outputs
     monkeypatch.setattr(StereoSession, "run_outputs", lambda self, l, r: runs.append(l.shape) or real(self, l, r))
     with caplog.at_level(logging.INFO, logger="rresm_infer"):
-        est = DepthEstimator(constant_model, calibration=shared_data / SCARED_YAML, warmup=True)
+        est = DepthEstimator(constant_model, calibration=shared_data / SCARED_YAML, warmup=True, preset="full")
     assert runs == [] and not est._rectifiers
     assert any("warm-up left to the first pair" in r.getMessage() and "records no image size" in r.getMessage()
                for r in caplog.records)
@@ -35,7 +35,7 @@ def test_warmup_with_the_scared_yaml_is_left_to_the_first_pair(shared_data, cons
     # An explicit size still warms up, at the padded network size, with the maps of that size.
     runs.clear()
     DepthEstimator(constant_model, calibration=shared_data / SCARED_YAML, warmup_size=(1024, 1280))
-    assert runs == [(1, 3, 1024, 1280)]
+    assert runs == [(1, 3, 448, 560)]  # the default preset's network, 554x443, padded to the graph's multiple
 
 
 @pytest.mark.parametrize("given, name", [
@@ -129,3 +129,14 @@ def test_json_names_video_frames_by_the_absolute_video_path(tmp_path, constant_m
     doc = json.loads(res.stdout)
     assert [p["left"] for p in doc["pairs"]] == [f"{video.resolve()}#0", f"{video.resolve()}#1"]
     assert all(Path(p).is_absolute() for p in _json_paths(doc))
+
+
+def test_video_loop_without_a_source_says_so_in_one_line():
+    import subprocess
+    import sys
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "video_loop.py"
+    done = subprocess.run([sys.executable, str(example)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    assert done.stderr.strip() == ("video_loop: error: give one stacked video (with --stacked), a left and a right "
+                                   "video, or --demo N")

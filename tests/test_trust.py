@@ -190,7 +190,8 @@ def median(result) -> float:
 
 def test_the_sample_itself_is_not_warned(sample_normal):
     assert sample_normal.warnings == ()
-    assert median(sample_normal) == pytest.approx(82.3, abs=2.0)
+    gt = cv2.imread(str(SAMPLE / "disparity_gt.png"), cv2.IMREAD_UNCHANGED) / 256.0
+    assert median(sample_normal) == pytest.approx(float(np.median(517.5 * 4.1 / gt[gt > 0])), abs=1.5)  # 83.5 mm
     assert sample_normal.valid.mean() > 0.88
     a = sample_normal.alignment
     assert a.swapped is False and a.identical is False and a.median_dx_px > 20
@@ -212,17 +213,23 @@ def test_same_image_twice_is_warned(sample_estimator):
     assert any("the two views look identical" in w for w in r.warnings)
 
 
-def test_scale_below_what_the_network_handles_is_warned(tmp_path):
+def test_a_network_below_what_it_handles_is_warned_unless_refined_up(tmp_path):
+    """A small input that the network runs at as it is: warned (its fine structure is below the network's
+    1/4-resolution grid). A small network whose disparity is refined up to the input (a scale, a preset): not."""
+    left, right = (cv2.resize(cv2.imread(str(SAMPLE / n)), (200, 160), interpolation=cv2.INTER_AREA)
+                   for n in ("left.png", "right.png"))
+    small = DepthEstimator(providers="cpu", preset="full", min_network_side=0, focal_px=161.7,
+                           baseline_mm=4.1).predict(left, right)
+    assert small.network_size == (200, 160) and small.levels == ()
+    (w,) = [w for w in small.warnings if "the network runs at" in w]
+    assert "200x160 px" in w and "under the 256 px shorter side" in w
     r = DepthEstimator(calibration=SAMPLE_CALIB, providers="cpu", scale=0.25).predict(
         SAMPLE / "left.png", SAMPLE / "right.png")
-    # 45 mm against ~83 with the 2026-12-14 model; the 2026-12-16 one (trained on disparities from ~3 px) gets
-    # 82.6 mm here, but the warning stays: the sample's fine structure is below the network's 1/4-resolution grid.
-    assert r.network_size == (160, 128)
-    (w,) = [w for w in r.warnings if "the network runs at" in w]
-    assert "160x128 px (scale 0.25 of 640x512)" in w and "use a larger scale" in w
+    assert r.network_size == (160, 128) and r.levels == ((320, 256), (640, 512))
+    assert not any("the network runs at" in w for w in r.warnings)
     proc = command(SAMPLE / "left.png", SAMPLE / "right.png", "--calib", SAMPLE_CALIB, "--scale", 0.25,
                    "-o", tmp_path)
-    assert "160x128" in warned(proc, "under the 256 px shorter side")
+    assert proc.returncode == 0 and "under the 256 px" not in proc.stderr
 
 
 def test_black_vignette_is_not_valid(sample_estimator):
@@ -247,9 +254,9 @@ def test_black_vignette_is_not_valid(sample_estimator):
 
 def _rectified_case(toy, c, tmp_path, **kw):
     left, right = (cv2.imread(str(SAMPLE / n)) for n in ("left.png", "right.png"))
-    r = DepthEstimator(toy(c), focal_px=kw.get("focal", 517.5), baseline_mm=4.1).predict(left, right)
+    r = DepthEstimator(toy(c), focal_px=kw.get("focal", 517.5), baseline_mm=4.1, preset="full").predict(left, right)
     proc = command(SAMPLE / "left.png", SAMPLE / "right.png", "--model", toy(c), "--focal-px",
-                   kw.get("focal", 517.5), "--baseline-mm", 4.1, "-o", tmp_path)
+                   kw.get("focal", 517.5), "--baseline-mm", 4.1, "--preset", "full", "-o", tmp_path)
     return r, proc
 
 
@@ -283,7 +290,7 @@ def test_valid_fraction_far_below_real_pairs_is_warned(toy, tmp_path):
 def test_alignment_not_verifiable_is_warned(toy, tmp_path):
     flat = np.full((512, 640, 3), 128, np.uint8)
     flat[:, ::2] = 140  # content, but no corner to track
-    r = DepthEstimator(toy(10), focal_px=517.5, baseline_mm=4.1).predict(flat, flat[:, ::-1].copy())
+    r = DepthEstimator(toy(10), focal_px=517.5, baseline_mm=4.1, preset="full").predict(flat, flat[:, ::-1].copy())
     assert r.alignment.misaligned is None and r.alignment.matches < 20
     assert any(w.startswith("alignment not verifiable: only") for w in r.warnings)
     cv2.imwrite(str(tmp_path / "l.png"), flat)

@@ -37,6 +37,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..alignment import aligned_right
+from ..cascade import DEFAULT_PRESET, PRESETS
 from ..cli import PROVIDERS, OneLineErrors, check_alpha
 from ..depth import depth_from_disparity, image_evidence, valid_disparity
 from ..errors import ImageError, InferenceError, RRESMError
@@ -363,13 +364,14 @@ def sgbm_predictors(config: SGBMConfig = SGBMConfig(), align_rows: bool = True) 
 
 
 def model_predictor(model: Path, providers: str = "auto", min_network_side: int | None = None,
-                    target_disparity: float | None = None, align_rows: bool = True) -> Predictor:
+                    target_disparity: float | None = None, align_rows: bool = True,
+                    preset: str | None = None) -> Predictor:
     """The RRESM model through the runtime's estimator, on already rectified pairs (no calibration): its disparity
-    and, where the graph has one, its confidence."""
+    and, where the graph has one, its confidence. ``preset`` None: the estimator's default."""
     from ..estimator import DepthEstimator  # imported here: SGBM-only use needs no onnxruntime session stack
 
     estimator = DepthEstimator(model=model, calibration=None, providers=providers, min_network_side=min_network_side,
-                               target_disparity=target_disparity, align_rows=align_rows)
+                               target_disparity=target_disparity, align_rows=align_rows, preset=preset)
 
     def predict(left: np.ndarray, right: np.ndarray) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         result = estimator.predict(left, right)
@@ -598,7 +600,7 @@ def depth_predictors(estimator: DepthEstimator, sgbm: SGBMConfig = SGBMConfig())
 
 def keyframe_predictors(
     model: Path, providers: str = "auto", alpha: float = -1.0, sgbm: SGBMConfig = SGBMConfig(),
-    target_disparity: float | None = None, align_rows: bool = True,
+    target_disparity: float | None = None, align_rows: bool = True, preset: str | None = None,
 ) -> Callable[[Path], Mapping[str, DepthPredictor]]:
     """calibration file -> :func:`depth_predictors` of an estimator with that calibration.
 
@@ -614,7 +616,7 @@ def keyframe_predictors(
         content = calibration.read_bytes()
         if last is None or last[0] != content:
             estimator = DepthEstimator(model=model, calibration=calibration, providers=providers, alpha=alpha,
-                                       target_disparity=target_disparity, align_rows=align_rows)
+                                       target_disparity=target_disparity, align_rows=align_rows, preset=preset)
             last = (content, depth_predictors(estimator, sgbm))
         return last[1]
 
@@ -786,6 +788,9 @@ class _EvalCommand(OneLineErrors):
 @click.option("--target-disparity", type=click.FloatRange(min=0, min_open=True), default=None,
               help="As rresm-infer's, for every kind of DATA: a second pass, enlarged, where the model's "
                    "disparities (99th percentile, px) fall below this (default: off).")
+@click.option("--preset", type=click.Choice(list(PRESETS)), default=DEFAULT_PRESET, show_default=True,
+              help="As rresm-infer's: the network's pixels, its disparity refined up to the input size "
+                   "(full: the network at the input's size).")
 @click.option("--no-align-rows", is_flag=True,
               help="As rresm-infer's: leave the rows as given, for the model and for SGBM (default: both get the "
                    "estimator's row re-alignment, so that they differ in the matcher only).")
@@ -804,7 +809,8 @@ class _EvalCommand(OneLineErrors):
 @click.option("--providers", "providers_alias", type=click.Choice(PROVIDERS), default=None, hidden=True)
 def main(data: tuple[Path, ...], model: Path | None, max_disparity: float, limit: int | None, out: Path, alpha: float,
          provider: str, scales: tuple[float, ...], min_network_side: int | None, target_disparity: float | None,
-         no_align_rows: bool, depth_png_scale: str, protocol: str, frame_step: int, providers_alias: str | None) -> None:
+         preset: str, no_align_rows: bool, depth_png_scale: str, protocol: str, frame_step: int,
+         providers_alias: str | None) -> None:
     """Evaluate the RRESM model and StereoSGBM (holes filled, and raw) on DATA, in the same run.
 
     DATA (one or more folders; several: disparity sets only): rectified pairs with GT disparity (left/ right/
@@ -831,17 +837,18 @@ def main(data: tuple[Path, ...], model: Path | None, max_disparity: float, limit
                          f"{SEQUENCE_GT}/", data[0])
     keyframes = find_keyframes(data[0])[:limit] if len(data) == 1 and not sequences else []
     if sequences:
-        predictors_for = keyframe_predictors(model, provider, alpha, sgbm_config, target_disparity, align_rows)
+        predictors_for = keyframe_predictors(model, provider, alpha, sgbm_config, target_disparity, align_rows, preset)
         run = _run_sequences(sequences, predictors_for, png_scales, frame_step, alpha)
     elif keyframes:
-        predictors_for = keyframe_predictors(model, provider, alpha, sgbm_config, target_disparity, align_rows)
+        predictors_for = keyframe_predictors(model, provider, alpha, sgbm_config, target_disparity, align_rows, preset)
         run = _run_keyframes(keyframes, predictors_for, png_scales["keyframe"], alpha)
     else:
         pairs = [p for folder in data for p in select_pairs(folder)][:limit]
-        predictors = {"model": model_predictor(model, provider, min_network_side, target_disparity, align_rows),
+        predictors = {"model": model_predictor(model, provider, min_network_side, target_disparity, align_rows,
+                                                    preset),
                       **sgbm_predictors(sgbm_config, align_rows)}
         run = _run_pairs(pairs, predictors, max_disparity, scales, min_network_side)
-    run.settings.update(target_disparity=target_disparity, align_rows=align_rows)
+    run.settings.update(target_disparity=target_disparity, align_rows=align_rows, preset=preset)
     write_results(out, run.rows, {"data": [str(d) for d in data], "model": str(model), **run.settings,
                                   "sgbm": asdict(sgbm_config), "methods": run.summary}, run.frame_rows)
     _echo_report(run)

@@ -3,7 +3,10 @@
     rresm-bench [--model M.onnx] [--previous OLD.onnx] [--checkpoint C.pt] [--int8 M.int8.onnx] [--quick] [--json out.json]
 
 Paths (rows), each through the same SDK pipeline (rectify -> align rows -> pre-process -> inference -> depth):
-  ort-fp32          the model on onnxruntime's CPU provider, intra-op threads = physical cores
+  ort-fp32          the model on onnxruntime's CPU provider at the input's size (preset "full"), intra-op threads =
+                    physical cores
+  fast, balanced    the same model and provider through the coarse-to-fine presets (``rresm_infer.cascade``): the
+                    network on a smaller copy of the pair, its disparity refined up to the input ("refine" column)
   ort-fp32:previous an earlier model on the same provider (only with --previous): a new model's cost against the
                     one it replaces, timed in the same rounds; its FLOPs are its own graph's
   ort-fp32-opt      the same weights after ``rresm_infer.tools.optimize``, only where that rewrites something: the export
@@ -45,8 +48,9 @@ import numpy as np
 
 from . import require_export, require_onnx
 
-# "align": the rectified rows' check and re-alignment (the estimator's "alignment" and "rows")
-STAGES = ("rectify", "align", "preprocess", "inference", "depth", "other")
+# "align": the rectified rows' check and re-alignment (the estimator's "alignment" and "rows"); "refine": the
+# coarse-to-fine levels above the network (its "refine_<w>x<h>", "snap" and "upsample")
+STAGES = ("rectify", "align", "preprocess", "inference", "refine", "depth", "other")
 FULL_SIZES = ((512, 640), (1024, 1280))  # (height, width)
 QUICK_SIZES = ((256, 320),)
 MATMUL_N = 2048
@@ -63,6 +67,7 @@ class RowSpec:
     checkpoint: str | None = None  # torch rows: .pt with {config, state_dict}
     threads: int = 1
     own_flops: bool = False  # another network (--previous), not the model in another precision or op order
+    preset: str = "full"  # the estimator's speed preset (rresm_infer.cascade.PRESETS)
 
 
 # ---------------------------------------------------------------------------------------------------- machine
@@ -223,7 +228,8 @@ def build_path(spec: RowSpec, width: int, height: int) -> Callable[[np.ndarray, 
 
     providers = spec.kind if spec.kind.startswith("openvino") else "cpu"
     # The sizes asked for are what the network runs at: no enlarging of small ones (the model's min_network_side).
-    est = DepthEstimator(spec.model, calibration, providers=providers, intra_op_threads=spec.threads, min_network_side=0)
+    est = DepthEstimator(spec.model, calibration, providers=providers, intra_op_threads=spec.threads, min_network_side=0,
+                         preset=spec.preset)
     if spec.kind == "torch":
         # DepthEstimator has no session argument; swapping its session keeps every other stage the SDK's own.
         est.session = _TorchSession(str(spec.checkpoint), est.session, spec.threads)  # type: ignore[assignment]
@@ -231,6 +237,8 @@ def build_path(spec: RowSpec, width: int, height: int) -> Callable[[np.ndarray, 
     def run(left: np.ndarray, right: np.ndarray) -> dict[str, float]:
         stages = dict(est.predict(left, right).timings)
         stages["align"] = stages.pop("alignment", 0.0) + stages.pop("rows", 0.0)
+        refine = [k for k in stages if k.startswith("refine_") or k in ("snap", "upsample")]
+        stages["refine"] = sum(stages.pop(k) for k in refine)
         return stages
 
     return run
@@ -254,9 +262,17 @@ def _sgbm_path(calibration, width: int, height: int) -> Callable[[np.ndarray, np
         depth_from_disparity(disparity, rect.focal_px, rect.baseline_mm, valid)
         t3 = time.perf_counter()
         return {"rectify": (t1 - t0) * 1e3, "align": 0.0, "preprocess": 0.0, "inference": (t2 - t1) * 1e3,
-                "depth": (t3 - t2) * 1e3}
+                "refine": 0.0, "depth": (t3 - t2) * 1e3}
 
     return run
+
+
+def _network_hw(spec: RowSpec, height: int, width: int) -> tuple[int, int]:
+    """(height, width) the network of a preset row runs at for input pairs of that size."""
+    from ..cascade import PRESETS, budget_size
+
+    w, h = budget_size((width, height), PRESETS[spec.preset].network_pixels)
+    return h, w
 
 
 def timed(path: Callable[[np.ndarray, np.ndarray], dict[str, float]], left: np.ndarray, right: np.ndarray) -> dict[str, float]:
@@ -330,6 +346,7 @@ def available_rows(model: Path, checkpoint: Path | None, int8: tuple[Path, ...],
     rows = [RowSpec("ort-fp32", "onnx", str(model), threads=threads)]
     if previous is not None:
         rows.append(RowSpec(PREVIOUS_ROW, "onnx", str(previous), threads=threads, own_flops=True))
+    rows += [RowSpec(name, "onnx", str(model), threads=threads, preset=name) for name in ("balanced", "fast")]
     subpixel = workdir / f"{model.stem}.opt.onnx"
     if optimize_file(model, subpixel):
         rows.append(RowSpec("ort-fp32-opt", "onnx", str(subpixel), threads=threads))
@@ -420,7 +437,8 @@ def run_benchmark(
         model_flops = graph_flops(next(s.model for s in rows if s.kind == "onnx" and s.model), h, w)
         for spec in rows:
             stats = {k: summary([s[k] for s in samples[spec.name]]) for k in (*STAGES, "total")}
-            flops = None if spec.kind == "sgbm" else graph_flops(spec.model, h, w) if spec.own_flops else model_flops
+            flops = (None if spec.kind == "sgbm" else graph_flops(spec.model, h, w) if spec.own_flops
+                     else graph_flops(spec.model, *_network_hw(spec, h, w)) if spec.preset != "full" else model_flops)
             row = {"size": [h, w], "path": spec.name, "stages_ms": {k: stats[k] for k in STAGES}, "total_ms": stats["total"],
                    "flops": flops, "gflops_per_s": flops / stats["inference"]["median"] / 1e6 if flops else None,
                    "peak_rss_mb": peak_memory_mb(spec, w, h) if memory else None}
@@ -431,14 +449,62 @@ def run_benchmark(
         row["speedup_vs_" + rows[0].name] = base["total_ms"]["median"] / row["total_ms"]["median"]
         row["inference_speedup_vs_" + rows[0].name] = base["stages_ms"]["inference"]["median"] / row["stages_ms"]["inference"]["median"]
         row["fraction_of_matmul"] = row["gflops_per_s"] / mm["median"] if row["gflops_per_s"] else None
-        pre_post = sum(row["stages_ms"][k]["median"] for k in ("rectify", "align", "preprocess", "depth", "other"))
+        pre_post = sum(row["stages_ms"][k]["median"] for k in ("rectify", "align", "preprocess", "refine", "depth",
+                                                               "other"))
         row["pre_post_fraction"] = pre_post / row["total_ms"]["median"]
     return {"matmul_gflops": mm, "results": results}
 
 
+# The shared real frames with GT that every accuracy column reads, where ../shared/data is beside the checkout.
+ACCURACY_FRAMES = ("middlebury2014_teddy_H", "middlebury2003_cones_pandora", "kitti2015_000005_10",
+                   "middlebury2014_motorcycle_Q")
+# The rows whose error is measured beside their time: every speed of the fp32 model, and the classical reference.
+ACCURACY_ROWS = ("ort-fp32", "balanced", "fast", "sgbm")
+
+
+def default_accuracy_data() -> tuple[Path, ...]:
+    shared = _SCARED.parent
+    return tuple(shared / name for name in ACCURACY_FRAMES if (shared / name).is_dir())
+
+
+def accuracy(rows: list[RowSpec], data: tuple[Path, ...], log: Callable[[str], None] = lambda s: None) -> dict:
+    """EPE (px) of each row of ACCURACY_ROWS on every pair of ``data`` (rresm-eval's disparity sets), at input
+    scale 1: {row: {pair: epe}, ...} with the mean over each folder's pairs as ``<folder>`` where it holds several.
+    SGBM is rresm-eval's ``sgbm_filled`` (holes filled, so that both answer every pixel)."""
+    from ..evaluation.evaluate import evaluate_pairs, load_sample, model_predictor, select_pairs, sgbm_predictors
+
+    predictors = {}
+    for spec in rows:
+        if spec.name in ACCURACY_ROWS and spec.kind == "onnx":
+            predictors[spec.name] = model_predictor(Path(spec.model), "cpu", preset=spec.preset)  # type: ignore[arg-type]
+        elif spec.name == "sgbm":
+            predictors["sgbm"] = sgbm_predictors()["sgbm_filled"]
+    out: dict[str, dict[str, float]] = {name: {} for name in predictors}
+    for folder in data:
+        pairs = select_pairs(folder)
+        log(f"accuracy: {folder.name} ({len(pairs)} pairs)")
+        scored = evaluate_pairs((load_sample(p) for p in pairs), predictors)
+        for name in predictors:
+            epes = [float(r["epe"]) for r in scored if r["method"] == name]
+            key = folder.name if len(epes) > 1 else str(next(r["pair"] for r in scored if r["method"] == name))
+            out[name][key] = float(np.mean(epes))
+    return out
+
+
+def format_accuracy(table: dict) -> str:
+    names = list(table)
+    sets = list(table[names[0]]) if names else []
+    head = f"{'EPE px (scale 1)':<34}" + "".join(f"{n:>10}" for n in names)
+    lines = [head, "-" * len(head)]
+    for s in sets:
+        lines.append(f"{s[:34]:<34}" + "".join(f"{table[n][s]:10.3f}" for n in names))
+    return "\n".join(lines)
+
+
 def format_table(report: dict) -> str:
     base = report["settings"]["baseline"]
-    head = (f"{'size':>10} {'path':<18} {'total ms':>15} {'rectify':>8} {'align':>6} {'pre':>7} {'infer':>9} {'depth':>7}"
+    head = (f"{'size':>10} {'path':<18} {'total ms':>15} {'rectify':>8} {'align':>6} {'pre':>7} {'infer':>9}"
+            f" {'refine':>7} {'depth':>7}"
             f" {'other':>6}"
             f" {'x base':>6} {'GFLOP':>7} {'GFLOP/s':>8} {'%mm':>5} {'peak MB':>8}")
     lines = [head, "-" * len(head)]
@@ -451,7 +517,7 @@ def format_table(report: dict) -> str:
         lines.append(
             f"{r['size'][0]:>4}x{r['size'][1]:<5} {r['path']:<18} {t['median']:7.1f} [{t['min']:.0f}-{t['max']:.0f}]".ljust(45)
             + f" {s['rectify']['median']:8.1f} {s['align']['median']:6.1f} {s['preprocess']['median']:7.1f}"
-            f" {s['inference']['median']:9.1f}"
+            f" {s['inference']['median']:9.1f} {s['refine']['median']:7.1f}"
             f" {s['depth']['median']:7.1f} {s['other']['median']:6.1f} {r['speedup_vs_' + base]:6.2f} {fl} {gs} {fr} {mem}"
         )
     for r in report["results"]:
@@ -501,8 +567,13 @@ _HELP = __doc__.replace("\n    rresm-bench [", "\n\b\n    rresm-bench [").replac
 @click.option("--quick", is_flag=True, help="CI-sized: 256x320 only, 3 repeats.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=Path("benchmark.json"),
               show_default=True)
+@click.option("--accuracy", "accuracy_data", type=click.Path(exists=True, file_okay=False, path_type=Path),
+              multiple=True, help="A disparity set (as rresm-eval reads) to score the fp32 speeds and SGBM on, "
+              "beside their times (repeatable; default: the shared real frames where ../shared/data is there).")
+@click.option("--no-accuracy", is_flag=True, help="Time only.")
 @click.option("--probe", nargs=2, hidden=True)
-def main(model, previous, checkpoint, int8, config, sizes, repeats, warmup, threads, no_memory, quick, json_path, probe) -> None:
+def main(model, previous, checkpoint, int8, config, sizes, repeats, warmup, threads, no_memory, quick, json_path,
+         accuracy_data, no_accuracy, probe) -> None:
     if probe:
         _probe(*probe)
         return
@@ -533,8 +604,13 @@ def main(model, previous, checkpoint, int8, config, sizes, repeats, warmup, thre
                                "baseline": rows[0].name, "model": str(model), "weights": weights,
                                "previous_model": str(previous) if previous else None}}
         report.update(run_benchmark(rows, sizes, repeats, warmup, not no_memory, lambda s: click.echo(s, err=True)))
+        data = () if no_accuracy else accuracy_data or (() if quick else default_accuracy_data())
+        if data:
+            report["accuracy_epe_px"] = accuracy(rows, data, lambda s: click.echo(s, err=True))
     json_path.write_text(json.dumps(report, indent=2))
     click.echo(format_table(report))
+    if "accuracy_epe_px" in report:
+        click.echo(format_accuracy(report["accuracy_epe_px"]))
     click.echo(f"wrote {json_path}")
 
 
