@@ -48,7 +48,7 @@ class Stopped(BaseException):
         self.signum = signum
 
 
-def _raise_stopped(signum: int, frame: object) -> None:
+def raise_stopped(signum: int, frame: object) -> None:
     def stop() -> None:
         raise Stopped(signum)
 
@@ -63,7 +63,7 @@ def stop_signals_raise() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = {s: signal.signal(s, _raise_stopped) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.signal(s, raise_stopped) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
@@ -78,6 +78,7 @@ class OneLineErrors(click.Command):
     """
 
     prog = PROG
+    stopped_message = "stopped by {signal}; every output written is whole, no partial pair or temporary is left"
 
     def main(self, *args, **kwargs):  # type: ignore[override]
         kwargs["standalone_mode"] = False
@@ -85,9 +86,8 @@ class OneLineErrors(click.Command):
             with stop_signals_raise():
                 rc = super().main(*args, **kwargs)
         except Stopped as e:
-            name = signal.Signals(e.signum).name
-            _fail(f"stopped by {name}; every output written is whole, no partial pair or temporary is left",
-                  prog=self.prog, status=128 + e.signum)
+            _fail(self.stopped_message.format(signal=signal.Signals(e.signum).name), prog=self.prog,
+                  status=128 + e.signum)
         except click.exceptions.Abort:
             click.echo(f"{self.prog}: error: aborted", err=True)
             sys.exit(130)
@@ -135,7 +135,7 @@ def check_max_pixels_option(ctx: click.Context | None, param: click.Parameter | 
     return value
 
 
-def _images_in(folder: Path) -> list[Path]:
+def images_in(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
 
 
@@ -201,7 +201,7 @@ def collect_pairs(left: Path, right: Path | None, stacked: str | None) -> tuple[
         folder, other = (left, right) if left.is_dir() else (right, left)
         raise ImageError(f"is a folder but {other} is not; give two image files, two folders or two videos", folder)
     if left.is_dir():
-        lefts, rights = _images_in(left), _images_in(right)
+        lefts, rights = images_in(left), images_in(right)
         if not lefts:
             raise ImageError("no images in folder", left)
         stems = [p.stem for p in lefts]
@@ -220,27 +220,79 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
         yield f"{video.stem}_{index:06d}", l, r, name, name
 
 
+# The estimator's options, the same on every command that builds one (rresm-infer, rresm-stream).
+ESTIMATOR_OPTIONS = (
+    click.option("--calib", type=click.Path(path_type=Path), help="Stereo calibration (SCARED yaml or JSON), or "
+                 "Middlebury's calib.txt of a rectified pair. Without it the inputs must already be rectified."),
+    click.option("--model", type=click.Path(path_type=Path), help="ONNX model (default: the installed one)."),
+    click.option("--provider", type=click.Choice(PROVIDERS), default="auto", show_default=True,
+                 help="Where the network runs: auto (CUDA if onnxruntime-gpu sees a GPU, else CPU), cpu, cuda, "
+                      "tensorrt (fp16, engine cache), or OpenVINO's CPU runtime in f32 / bf16 (pip install "
+                      "'rresm-infer[openvino]')."),
+    click.option("--alpha", type=float, default=-1.0, show_default=True, callback=check_alpha,
+                 help="stereoRectify alpha (-1, or 0..1)."),
+    click.option("--preset", type=click.Choice(["fast", "balanced", "full"]), default=None,
+                 help="Speed: the network on a smaller copy of the pair (fast, balanced), its disparity refined up to "
+                      "the input size, or at the input's own size (full, the most exact).  [default: balanced]"),
+    click.option("--latency-ms", type=click.FloatRange(0, min_open=True), default=None, metavar="MS",
+                 help="Instead of --preset: the largest network whose measured time per pair on this machine fits "
+                      "MS (measured once per image size, before the first pair)."),
+    click.option("--scale", type=click.FloatRange(0, 1, min_open=True), default=None,
+                 help="Instead of --preset: run the network at this fraction of the resolution, refined up to it."),
+    click.option("--no-align-rows", is_flag=True,
+                 help="Leave the rectified rows as they are: by default a residual vertical offset (0.1-2 px, fitted "
+                      "over matched features) is removed by resampling the right view."),
+    click.option("--min-confidence", type=click.FloatRange(0, 1), default=None,
+                 help="Pixels below this network confidence (0..1) are not valid; 0 keeps all. Graphs without a "
+                      "confidence output ignore it.  [default: 0.8]"),
+    click.option("--min-network-side", type=click.IntRange(min=0), default=None,
+                 help="Images whose shorter side (px) is smaller are enlarged to it for the network (at most 4x, "
+                      "before --scale): it is more exact on larger disparities. 0 turns it off.  [default: the model's "
+                      "metadata min_network_side, 512 for the shipped model]"),
+    click.option("--target-disparity", type=click.FloatRange(min=0, min_open=True), default=None, metavar="PX",
+                 help="Where the network's disparities (99th percentile) fall below PX, run the pair again enlarged "
+                      "(at most 1.5x) so that they reach it: slower, more exact on small disparities (70 was "
+                      "measured, docs/accuracy.md).  [default: off]"),
+)
+
+
+def estimator_options(command):
+    """Adds ESTIMATOR_OPTIONS to a click command; :func:`build_estimator` takes what they parse."""
+    for option in reversed(ESTIMATOR_OPTIONS):
+        command = option(command)
+    return command
+
+
+def build_estimator(calib, model, provider, alpha, preset, latency_ms, scale, no_align_rows, min_confidence,
+                    min_network_side, target_disparity, **more):
+    """The DepthEstimator the options ask for (``more``: the command's own estimator arguments)."""
+    from .estimator import DEFAULT_MIN_CONFIDENCE, DepthEstimator
+
+    speed = [name for name, value in (("--preset", preset), ("--latency-ms", latency_ms), ("--scale", scale))
+             if value is not None]
+    if len(speed) > 1:
+        raise click.UsageError(f"give one of --preset, --latency-ms and --scale, not {' and '.join(speed)}")
+    return DepthEstimator(
+        model=model, calibration=calib, providers=provider, alpha=alpha, preset=preset, latency_ms=latency_ms,
+        scale=scale, align_rows=not no_align_rows,
+        min_confidence=DEFAULT_MIN_CONFIDENCE if min_confidence is None else min_confidence,
+        min_network_side=min_network_side, target_disparity=target_disparity, **more)
+
+
+def quiet_sdk_log() -> None:
+    """The commands print warnings themselves (or put them in the JSON); without a handler Python's last-resort
+    handler would print them a second time."""
+    sdk_log = logging.getLogger("rresm_infer")
+    if not any(isinstance(h, logging.NullHandler) for h in sdk_log.handlers):
+        sdk_log.addHandler(logging.NullHandler())
+
+
 @click.command(cls=OneLineErrors, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("left", type=click.Path(path_type=Path))
 @click.argument("right", type=click.Path(path_type=Path), required=False)
-@click.option("--calib", type=click.Path(path_type=Path), help="Stereo calibration (SCARED yaml or JSON), or "
-              "Middlebury's calib.txt of a rectified pair. Without it the inputs must already be rectified.")
 @click.option("-o", "--output", type=str, default="rresm_out", show_default=True, callback=check_output,
               help="Output folder.")
-@click.option("--model", type=click.Path(path_type=Path), help="ONNX model (default: the installed one).")
-@click.option("--provider", type=click.Choice(PROVIDERS), default="auto", show_default=True,
-              help="Where the network runs: auto (CUDA if onnxruntime-gpu sees a GPU, else CPU), cpu, cuda, tensorrt "
-                   "(fp16, engine cache), or OpenVINO's CPU runtime in f32 / bf16 (pip install 'rresm-infer[openvino]').")
-@click.option("--alpha", type=float, default=-1.0, show_default=True, callback=check_alpha,
-              help="stereoRectify alpha (-1, or 0..1).")
-@click.option("--preset", type=click.Choice(["fast", "balanced", "full"]), default=None,
-              help="Speed: the network on a smaller copy of the pair (fast, balanced), its disparity refined up to "
-                   "the input size, or at the input's own size (full, the most exact).  [default: balanced]")
-@click.option("--latency-ms", type=click.FloatRange(0, min_open=True), default=None, metavar="MS",
-              help="Instead of --preset: the largest network whose measured time per pair on this machine fits "
-                   "MS (measured once per image size, before the first pair).")
-@click.option("--scale", type=click.FloatRange(0, 1, min_open=True), default=None,
-              help="Instead of --preset: run the network at this fraction of the resolution, refined up to it.")
+@estimator_options
 @click.option("--focal-px", type=float,
               help="Focal length (px) of already-rectified inputs, for depth without --calib.")
 @click.option("--baseline-mm", type=float, help="Baseline (mm) of already-rectified inputs, with --focal-px.")
@@ -252,60 +304,31 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
 @click.option("--ply", is_flag=True, help="Also write a coloured point cloud (.ply, mm).")
 @click.option("--no-alignment-check", is_flag=True,
               help="Skip the check that the rectified rows line up (it warns when the calibration does not fit).")
-@click.option("--no-align-rows", is_flag=True,
-              help="Leave the rectified rows as they are: by default a residual vertical offset (0.1-2 px, fitted "
-                   "over matched features) is removed by resampling the right view.")
 @click.option("--stacked", type=click.Choice(["vertical", "horizontal"]),
               help="LEFT is one video with both views per frame (vertical: left on top, as SCARED rgb.mp4).")
 @click.option("--max-pixels", type=int, default=DEFAULT_MAX_PIXELS, show_default=True,
               callback=check_max_pixels_option,
               help="Largest image (width x height, per view) accepted; the network needs ~1 KB of memory a pixel.")
-@click.option("--min-confidence", type=click.FloatRange(0, 1), default=None,
-              help="Pixels below this network confidence (0..1) are not valid; 0 keeps all. Graphs without a "
-                   "confidence output ignore it.  [default: 0.8]")
-@click.option("--min-network-side", type=click.IntRange(min=0), default=None,
-              help="Images whose shorter side (px) is smaller are enlarged to it for the network (at most 4x, before "
-                   "--scale): it is more exact on larger disparities. 0 turns it off.  [default: the model's "
-                   "metadata min_network_side, 512 for the shipped model]")
-@click.option("--target-disparity", type=click.FloatRange(min=0, min_open=True), default=None, metavar="PX",
-              help="Where the network's disparities (99th percentile) fall below PX, run the pair again enlarged "
-                   "(at most 1.5x) so that they reach it: slower, more exact on small disparities (70 was "
-                   "measured, docs/accuracy.md).  [default: off]")
-def main(left, right, calib, output, model, provider, alpha, preset, latency_ms, scale, focal_px, baseline_mm, doffs_px, as_json,
-         save_rectified, ply, no_alignment_check, no_align_rows, stacked, max_pixels, min_confidence, min_network_side,
-         target_disparity) -> None:
+def main(left, right, output, focal_px, baseline_mm, doffs_px, as_json, save_rectified, ply, no_alignment_check,
+         stacked, max_pixels, **estimator) -> None:
     """Depth in millimetres from a stereo endoscope pair: LEFT RIGHT images, folders of images, or videos.
 
     Folders pair by file name: the same names on both sides, or names that differ only by a left/right word
     (left/right, L/R, 0/1, im0/im1; e.g. Left_Image.png + Right_Image.png, 001_L.png + 001_R.png)."""
     from tqdm import tqdm
 
-    from .estimator import DEFAULT_MIN_CONFIDENCE, DepthEstimator
     from .writers import summary, write_outputs
 
-    # Warnings are printed below (or put in the JSON); without a handler Python would print them a second time.
-    sdk_log = logging.getLogger("rresm_infer")
-    if not any(isinstance(h, logging.NullHandler) for h in sdk_log.handlers):
-        sdk_log.addHandler(logging.NullHandler())
+    quiet_sdk_log()
     if (focal_px is None) != (baseline_mm is None):
         raise click.UsageError("give both --focal-px and --baseline-mm, or neither")
     if doffs_px is not None and focal_px is None:
         raise click.UsageError("--doffs-px needs --focal-px and --baseline-mm")
-    if calib is not None and focal_px is not None:
+    if estimator["calib"] is not None and focal_px is not None:
         raise click.UsageError("--focal-px/--baseline-mm are for rectified inputs; they conflict with --calib")
-    speed = [name for name, value in (("--preset", preset), ("--latency-ms", latency_ms), ("--scale", scale))
-             if value is not None]
-    if len(speed) > 1:
-        raise click.UsageError(f"give one of --preset, --latency-ms and --scale, not {' and '.join(speed)}")
     total, pairs = collect_pairs(left, right, stacked)
-    estimator = DepthEstimator(
-        model=model, calibration=calib, providers=provider, alpha=alpha, preset=preset, latency_ms=latency_ms,
-        scale=scale,
-        focal_px=focal_px, baseline_mm=baseline_mm, doffs_px=doffs_px, alignment_check=not no_alignment_check,
-        align_rows=not no_align_rows, max_pixels=max_pixels,
-        min_confidence=DEFAULT_MIN_CONFIDENCE if min_confidence is None else min_confidence,
-        min_network_side=min_network_side, target_disparity=target_disparity,
-    )
+    estimator = build_estimator(**estimator, focal_px=focal_px, baseline_mm=baseline_mm, doffs_px=doffs_px,
+                                alignment_check=not no_alignment_check, max_pixels=max_pixels)
     report = []
     progress = tqdm(pairs, total=total, unit="pair", file=sys.stderr, disable=as_json or total == 1)
     for stem, l, r, l_name, r_name in progress:

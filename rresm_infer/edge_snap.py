@@ -3,8 +3,9 @@
 A disparity brought up from a smaller network ramps across depth edges over as many pixels as the network's pixels
 were larger. The snap moves a pixel to the mode of its neighbours' disparities weighted by how alike their colours
 are to its own (a few mean-shift steps with a shrinking kernel), which picks one side of an edge. It runs only where
-the neighbours' disparities spread over more than ``min_spread`` px: elsewhere the candidates agree and the mode is
-the pixel's own value to within that, and the work (25 candidates, four weighted means) is paid only at the edges. At those pixels the arithmetic is the graph module's (``tests/test_edge_snap_runtime.py``).
+the disparity bends by more than ``min_spread`` px (:func:`edge_pixels`): elsewhere the mode is the pixel's own
+value to within that, and the work (25 candidates, four weighted means) is paid only at the edges. At those pixels
+the arithmetic is the graph module's (``tests/test_edge_snap_runtime.py``).
 """
 from __future__ import annotations
 
