@@ -23,6 +23,7 @@ import click
 import numpy as np
 
 from .errors import ImageError, RRESMError
+from .stream import is_video
 from .formats import IMAGE_SUFFIXES, check_output_folder, run_when_writes_end
 from .images import DEFAULT_MAX_PIXELS
 
@@ -189,12 +190,12 @@ def pair_by_name(lefts: list[Path], rights: list[Path]) -> list[tuple[Path, Path
 
 def collect_pairs(left: Path, right: Path | None, stacked: str | None) -> tuple[int | None, Iterator[Pair]]:
     """(number of pairs if known, iterator of pairs) for the accepted input forms."""
-    from .stream import is_video, iter_stereo_video
+    from .stream import frame_count, iter_stereo_video
 
     if stacked is not None:
         if right is not None:
             raise click.UsageError("with --stacked give one video (LEFT) and no RIGHT")
-        return None, _video_pairs(iter_stereo_video(left, stacked=stacked), left)
+        return frame_count(left), _video_pairs(iter_stereo_video(left, stacked=stacked), left)
     if right is None:
         raise click.UsageError("missing argument RIGHT (or use --stacked vertical|horizontal with one video)")
     if left.is_dir() != right.is_dir():
@@ -210,7 +211,9 @@ def collect_pairs(left: Path, right: Path | None, stacked: str | None) -> tuple[
         pairs = pair_by_name(lefts, rights)
         return len(pairs), iter((l.stem, l, r, absolute(l), absolute(r)) for l, r in pairs)
     if is_video(left) and is_video(right):
-        return None, _video_pairs(iter_stereo_video(left, right), left)
+        counts = [frame_count(left), frame_count(right)]
+        total = None if None in counts else min(counts)  # type: ignore[type-var]
+        return total, _video_pairs(iter_stereo_video(left, right), left)
     return 1, iter([(left.stem, left, right, absolute(left), absolute(right))])
 
 
@@ -288,6 +291,7 @@ def quiet_sdk_log() -> None:
 
 
 @click.command(cls=OneLineErrors, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="rresm-infer", prog_name=PROG)
 @click.argument("left", type=click.Path(path_type=Path))
 @click.argument("right", type=click.Path(path_type=Path), required=False)
 @click.option("-o", "--output", type=str, default="rresm_out", show_default=True, callback=check_output,
@@ -331,8 +335,13 @@ def main(left, right, output, focal_px, baseline_mm, doffs_px, as_json, save_rec
                                 alignment_check=not no_alignment_check, max_pixels=max_pixels)
     report = []
     progress = tqdm(pairs, total=total, unit="pair", file=sys.stderr, disable=as_json or total == 1)
+    # A video's frames share cameras and calibration: its first frame's row fit serves every later frame.
+    video_rows = None
+    from_video = stacked is not None or is_video(left)
     for stem, l, r, l_name, r_name in progress:
-        result = estimator.predict(l, r)
+        result = estimator.predict(l, r, rows=video_rows)
+        if from_video and video_rows is None:
+            video_rows = result.rows
         written = write_outputs(result, output, stem, save_rectified=save_rectified, ply=ply)
         entry = {"left": l_name, "right": r_name, "files": [absolute(p) for p in written], **summary(result)}
         report.append(entry)

@@ -341,19 +341,26 @@ class DepthEstimator:
         pad = padding_for(nh, nw, self.session.pad_multiple)
         self.session.warmup(nh + pad.bottom, nw + pad.right)  # the padded size predict will feed
 
-    def predict(self, left: ImageSource, right: ImageSource) -> StereoResult:
-        """Disparity, depth and validity of one pair; each view is a file path or a uint8/uint16 image array."""
-        left_img, right_img = self._load(left, right)
+    def predict(self, left: ImageSource, right: ImageSource, *, rows: RowFit | None = None) -> StereoResult:
+        """Disparity, depth and validity of one pair; each view is a file path or a uint8/uint16 image array.
+
+        ``rows``: apply this row fit (an earlier pair's ``result.rows``, same cameras and size) instead of fitting
+        the rows again, for this pair only; what ``align_rows=`` does for every pair. Ignored with
+        ``align_rows=False``."""
+        if rows is not None and not isinstance(rows, RowFit):
+            raise ValueError(f"rows must be a RowFit (a result's rows) or None, got {rows!r}")
+        fit = rows or self.fixed_rows
+        left_img, right_img = self._load(left, right, fit)
         h, w = left_img.shape[:2]
-        result = self._predict(left_img, right_img, self.network_size(w, h), self._preset(w, h))
+        result = self._predict(left_img, right_img, self.network_size(w, h), self._preset(w, h), fit)
         for message in result.warnings:
             log.warning("%s: %s", left if not isinstance(left, np.ndarray) else "pair", message)
         return result
 
     def _predict(self, left_img: np.ndarray, right_img: np.ndarray, net_size: tuple[int, int],
-                 preset: Preset) -> StereoResult:
+                 preset: Preset, rows: RowFit | None = None) -> StereoResult:
         """``predict`` of a loaded pair with the network at ``net_size`` (width, height), refined up to the input as
-        ``preset`` says (``cascade.pyramid``, ``cascade.refine_up``)."""
+        ``preset`` says (``cascade.pyramid``, ``cascade.refine_up``); ``rows``: a row fit to apply, None: fit."""
         timings: dict[str, float] = {}
         h, w = left_img.shape[:2]
         levels = pyramid(net_size, (w, h), preset.refine_pixels)
@@ -367,7 +374,7 @@ class DepthEstimator:
             with _timed(timings, "alignment"):
                 alignment = check_alignment(left_r, right_r, content, rectifier=rect)
             warnings += alignment.warnings()
-        rows, aligned = self._realigned(left_r, right_r, content, timings)
+        rows, aligned = self._realigned(left_r, right_r, content, timings, rows)
         realigned, right_r = aligned is not right_r, aligned
         raw = self._run_at(left_r, right_r, net_size, timings)
         if self.target_disparity is not None:
@@ -412,13 +419,13 @@ class DepthEstimator:
             _rectifier=rect,
         )
 
-    def _realigned(self, left: np.ndarray, right: np.ndarray, content: np.ndarray,
-                   timings: dict[str, float]) -> tuple[RowFit | None, np.ndarray]:
+    def _realigned(self, left: np.ndarray, right: np.ndarray, content: np.ndarray, timings: dict[str, float],
+                   fit: RowFit | None = None) -> tuple[RowFit | None, np.ndarray]:
         """(the rows' fit or None, the right view with its rows moved onto the left's where the fit says so)."""
         if not self.align_rows:
             return None, right
         with _timed(timings, "rows"):
-            rows, realigned = aligned_right(left, right, content, fit=self.fixed_rows)
+            rows, realigned = aligned_right(left, right, content, fit=fit)
         if realigned is not right:
             log.info("rows re-aligned: the right view moved %+.2f px at the centre (tilt %+.2f, stretch %+.2f px "
                      "across the image; %d features)", rows.offset_px, rows.tilt_px, rows.stretch_px, rows.inliers)
@@ -465,7 +472,8 @@ class DepthEstimator:
                         self.latency_ms, ms, width, height)
         return chosen
 
-    def _load(self, left: ImageSource, right: ImageSource) -> tuple[np.ndarray, np.ndarray]:
+    def _load(self, left: ImageSource, right: ImageSource,
+              fixed: RowFit | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Both views decoded in the estimator's colour order, checked against each other and the calibration."""
         for side, source in (("left", left), ("right", right)):
             check_image_source(source, side)
@@ -477,10 +485,9 @@ class DepthEstimator:
                 f"images are {w}x{h} but the calibration {self._source} is for {cw}x{ch}",
                 left if not isinstance(left, np.ndarray) else None,
             )
-        fixed = self.fixed_rows
         if fixed is not None and (fixed.width, fixed.height) != (w, h):
-            raise ImageError(f"images are {w}x{h} but the row fit given as align_rows is for {fixed.width}x"
-                             f"{fixed.height}", left if not isinstance(left, np.ndarray) else None)
+            raise ImageError(f"images are {w}x{h} but the row fit given is for {fixed.width}x{fixed.height}",
+                             left if not isinstance(left, np.ndarray) else None)
         return left_img, right_img
 
     def _rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[StereoRectifier | None, np.ndarray, np.ndarray]:

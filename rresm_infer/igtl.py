@@ -220,6 +220,7 @@ class _StreamCommand(OneLineErrors):
 
 
 @click.command(cls=_StreamCommand, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="rresm-infer", prog_name=PROG)
 @click.argument("source")
 @click.argument("right", required=False)
 @estimator_options

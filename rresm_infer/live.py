@@ -20,6 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .alignment import RowFit
 from .errors import ImageError
 from .estimator import DepthEstimator, StereoResult
 from .stream import is_video, iter_stereo_video, split_stacked
@@ -156,11 +157,15 @@ class LiveDepth:
         fps: read at most this many frames per second, as a camera would deliver them (a file's own rate);
             None or 0: as fast as the source gives them.
         max_frames: stop after computing this many pairs; None: at the end of the source.
+        reuse_rows: apply the first pair's row fit (``result.rows``) to every later pair of its size instead of
+            fitting again: the rows' offset belongs to the cameras and their calibration, not to the scene.
     """
 
     def __init__(self, estimator: DepthEstimator, frames: Iterable[tuple[int, np.ndarray, np.ndarray]],
-                 fps: float | None = None, max_frames: int | None = None) -> None:
+                 fps: float | None = None, max_frames: int | None = None, reuse_rows: bool = True) -> None:
         self.estimator = estimator
+        self.reuse_rows = reuse_rows
+        self.rows: RowFit | None = None  # the fit applied to later pairs, once one pair had it
         self._frames = frames
         self._period = 1.0 / fps if fps else 0.0
         self.max_frames = max_frames
@@ -194,13 +199,21 @@ class LiveDepth:
                 frame = self.slot.take()
                 if frame is None:
                     return
-                result = self.estimator.predict(frame.left, frame.right)
+                result = self.estimator.predict(frame.left, frame.right, rows=self._rows_for(frame))
+                if self.reuse_rows and self.rows is None:
+                    self.rows = getattr(result, "rows", None)
                 live = LiveResult(frame.index, frame.captured, time.time(), result)
                 self.computed += 1
                 self._latencies.append(live.latency_ms)
                 yield live
         finally:
             self.close()
+
+    def _rows_for(self, frame: Frame) -> RowFit | None:
+        fit = self.rows
+        if fit is None or (fit.width, fit.height) != (frame.left.shape[1], frame.left.shape[0]):
+            return None
+        return fit
 
     def close(self) -> None:
         """Stop the reader (it ends at its next frame)."""

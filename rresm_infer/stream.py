@@ -34,6 +34,20 @@ def _open(path: Path) -> Iterator[cv2.VideoCapture]:
         cap.release()
 
 
+def frame_count(path: str | Path) -> int | None:
+    """The number of frames the container says it holds (for a progress bar's total); None where it says none or
+    the file is no regular file (which reading it then reports)."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    cap = cv2.VideoCapture(str(path))
+    try:
+        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+    finally:
+        cap.release()
+    return count if count > 0 else None
+
+
 def split_stacked(frame: np.ndarray, stacked: str) -> tuple[np.ndarray, np.ndarray]:
     """One frame holding both views -> (left, right); vertical = left on top, horizontal = left on the left."""
     h, w = frame.shape[:2]

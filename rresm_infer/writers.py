@@ -193,6 +193,7 @@ def write_outputs(
 def summary(result: StereoResult) -> dict:
     """JSON-ready statistics of one result."""
     return {
+        "valid_fraction": round(float(result.valid.mean()), 4),  # of the disparity, with or without depth
         "depth_mm": depth_statistics(result.depth),
         "mean_confidence": None if result.confidence is None else round(float(result.confidence.mean()), 4),
         "network_size": None if result.network_size is None else list(result.network_size),

@@ -231,6 +231,10 @@ def test_a_given_row_fit_is_applied_without_fitting_again(model_factory, monkeyp
     assert again.rows is fitted.rows and again.rows_realigned and "rows" in again.timings
     np.testing.assert_array_equal(again.rectified_right, fitted.rectified_right)
     np.testing.assert_array_equal(again.disparity, fitted.disparity)
+    # The same for one pair: predict(rows=...) on an estimator that fits by default.
+    once = DepthEstimator(model, min_network_side=0).predict(left, right, rows=fitted.rows)
+    assert once.rows is fitted.rows
+    np.testing.assert_array_equal(once.rectified_right, fitted.rectified_right)
     # A fit that moves nothing (under 0.1 px) is carried but not applied.
     small = RowFit(offset_px=0.05, tilt_px=0.0, stretch_px=0.0, width=320, height=256, inliers=50, residual_px=0.1)
     r = DepthEstimator(model, min_network_side=0, align_rows=small).predict(left, right)
@@ -244,9 +248,13 @@ def test_a_given_row_fit_of_another_size_or_a_wrong_type_is_refused(model_factor
     cv2.imwrite(str(tmp_path / "r.png"), grey)
     fit = RowFit(offset_px=0.5, tilt_px=0.0, stretch_px=0.0, width=640, height=512, inliers=50, residual_px=0.1)
     model = model_factory()
-    with pytest.raises(ImageError, match=r"l\.png.*images are 320x256 but the row fit given as align_rows is for "
+    with pytest.raises(ImageError, match=r"l\.png.*images are 320x256 but the row fit given is for "
                                          r"640x512"):
         DepthEstimator(model, align_rows=fit).predict(tmp_path / "l.png", tmp_path / "r.png")
+    with pytest.raises(ImageError, match=r"images are 320x256 but the row fit given is for 640x512"):
+        DepthEstimator(model).predict(tmp_path / "l.png", tmp_path / "r.png", rows=fit)
+    with pytest.raises(ValueError, match="rows must be a RowFit"):
+        DepthEstimator(model).predict(tmp_path / "l.png", tmp_path / "r.png", rows=fit.as_dict())
     with pytest.raises(ValueError, match="align_rows must be True, False or a RowFit"):
         DepthEstimator(model, align_rows=fit.as_dict())
     assert DepthEstimator(model, align_rows=np.bool_(False)).align_rows is False

@@ -47,7 +47,7 @@ def test_a_source_faster_than_the_estimator_is_dropped_not_queued():
     result the newest frame at the time it was taken, and nothing lost track of."""
 
     class Slow:
-        def predict(self, left, right):
+        def predict(self, left, right, rows=None):
             time.sleep(0.02)
             return int(left[0])
 
@@ -296,3 +296,16 @@ def test_the_example_client_prints_each_frames_median(tmp_path):
     for line in lines:
         median = float(line.split("median depth ")[1].split(" mm")[0])
         assert 70 < median < 100, line  # the sample is ~83 mm away
+
+
+def test_later_frames_reuse_the_first_frames_row_fit(tmp_path):
+    """The sample's rows need re-aligning; after the first pair, LiveDepth applies that pair's fit (no tracking):
+    the same fit object on every result, and the right view resampled as the first one was."""
+    from rresm_infer import DepthEstimator
+
+    left, right = cv2.imread(str(SAMPLE / "left.png")), cv2.imread(str(SAMPLE / "right.png"))
+    live = LiveDepth(DepthEstimator(calibration=CALIB, preset="fast"), ((i, left, right) for i in range(4)), fps=4)
+    results = list(live)
+    assert len(results) >= 2 and live.rows is results[0].result.rows is not None
+    assert all(r.result.rows is live.rows for r in results[1:])
+    np.testing.assert_array_equal(results[-1].result.rectified_right, results[0].result.rectified_right)

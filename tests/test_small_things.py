@@ -140,3 +140,56 @@ def test_video_loop_without_a_source_says_so_in_one_line():
     assert done.returncode == 2
     assert done.stderr.strip() == ("video_loop: error: give one stacked video (with --stacked), a left and a right "
                                    "video, or --demo N")
+
+
+@pytest.mark.parametrize("command", ["rresm_infer", "rresm_infer.igtl", "rresm_infer.evaluation.evaluate",
+                                     "rresm_infer.tools.benchmark", "rresm_infer.tools.quantize"])
+def test_every_command_says_its_version(command):
+    import subprocess
+    import sys
+    from importlib.metadata import version
+
+    done = subprocess.run([sys.executable, "-m", command, "--version"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().endswith(f"version {version('rresm-infer')}")
+
+
+def test_the_benchs_fallback_pair_is_not_swapped(monkeypatch):
+    """Without the data folder rresm-bench times a shifted texture: the left view must be the left one."""
+    from rresm_infer.alignment import check_alignment
+    from rresm_infer.tools import benchmark
+
+    monkeypatch.setattr(benchmark, "_scared_views", lambda: None)
+    left, right = benchmark.bench_pair(320, 256)
+    check = check_alignment(left, right)
+    assert check.swapped is False and check.median_dx_px == pytest.approx(16, abs=0.5)
+
+
+def test_json_without_depth_gives_the_disparitys_valid_fraction(constant_model, tmp_path):
+    import subprocess
+    import sys
+
+    image = tmp_path / "l.png"
+    cv2.imwrite(str(image), np.random.default_rng(3).integers(0, 256, (64, 96, 3), dtype=np.uint8))
+    done = subprocess.run([sys.executable, "-m", "rresm_infer", str(image), str(image), "--model", str(constant_model),
+                           "--json", "--preset", "full", "-o", str(tmp_path / "out")],
+                          capture_output=True, text=True, timeout=120)
+    pair = json.loads(done.stdout)["pairs"][0]
+    assert pair["depth_mm"]["valid_fraction"] == 0.0 and 0.5 < pair["valid_fraction"] <= 1.0
+    assert [Path(f).name for f in pair["files"]] == ["l_disparity.png"]  # the toy graph has no confidence output
+
+
+def test_a_videos_progress_bar_knows_its_length(constant_model, tmp_path):
+    import subprocess
+    import sys
+
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (96, 128))
+    for i in range(4):
+        writer.write(np.random.default_rng(i).integers(0, 256, (128, 96, 3), dtype=np.uint8))
+    writer.release()
+    done = subprocess.run([sys.executable, "-m", "rresm_infer", str(video), "--stacked", "vertical", "--model",
+                           str(constant_model), "--preset", "full", "--focal-px", "500", "--baseline-mm", "4",
+                           "-o", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "4/4" in done.stderr

@@ -764,6 +764,7 @@ class _EvalCommand(OneLineErrors):
 
 
 @click.command(cls=_EvalCommand, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="rresm-infer", prog_name="rresm-eval")
 @click.argument("data", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--model", "model", type=click.Path(path_type=Path), default=None,
               help="RRESM ONNX model (default: the installed one, as rresm-infer).")
@@ -913,3 +914,7 @@ def _echo_report(run: _Run) -> None:
         click.echo("Confidence: AUSE (px) and EPE of the most confident half / EPE of all (model: its confidence "
                    "output; sgbm_filled: SGBM's left-right check):")
         click.echo(format_table(run.summary, CONFIDENCE_COLUMNS))
+
+
+if __name__ == "__main__":
+    main()

@@ -194,7 +194,8 @@ def bench_pair(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
         return tuple(cv2.resize(f, (width, height), interpolation=cv2.INTER_AREA) for f in frames)  # type: ignore
     rng = np.random.default_rng(0)
     tex = cv2.GaussianBlur(rng.integers(0, 255, (height, width + 32, 3), dtype=np.uint8), (5, 5), 0)
-    return np.ascontiguousarray(tex[:, 16 : 16 + width]), np.ascontiguousarray(tex[:, :width])
+    # The right view sees the scene 16 px further left: right(x) = left(x + 16), a disparity of 16 px.
+    return np.ascontiguousarray(tex[:, :width]), np.ascontiguousarray(tex[:, 16 : 16 + width])
 
 
 # ---------------------------------------------------------------------------------------------------- paths
@@ -549,6 +550,7 @@ _HELP = __doc__.replace("\n    rresm-bench [", "\n\b\n    rresm-bench [").replac
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]}, help=_HELP)
+@click.version_option(package_name="rresm-infer", prog_name="rresm-bench")
 @click.option("--model", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="ONNX model (default: the installed default model, else a random-weight --config graph).")
 @click.option("--previous", type=click.Path(exists=True, dir_okay=False, path_type=Path),

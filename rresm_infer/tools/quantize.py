@@ -386,9 +386,16 @@ def disparity_change(reference: str | Path, candidate: str | Path, data: Path, p
     return rows
 
 
+def package_version() -> str:
+    from importlib.metadata import version
+
+    return version("rresm-infer")
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="rresm-quantize", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"rresm-quantize, version {package_version()}")
     p.add_argument("src")
     p.add_argument("dst")
     p.add_argument("--pairs", type=int, default=8, help="calibration pairs (default 8)")
