@@ -394,7 +394,7 @@ def test_disk_full_midway_leaves_no_partial_files(ctx, tmp_path, monkeypatch):
 
 
 def test_unexpected_exception_is_one_internal_error_line(ctx, tmp_path, monkeypatch):
-    def broken(self, left, right):
+    def broken(self, left, right, **kwargs):
         raise RuntimeError("something the SDK did not foresee")
 
     monkeypatch.setattr(DepthEstimator, "predict", broken)

@@ -196,17 +196,18 @@ def test_a_late_client_gets_the_next_frames_and_a_vanished_one_stops_nothing(tmp
     assert not any("Traceback" in line for line in server.lines), server.lines
 
 
-def test_sigterm_stops_the_server_within_a_second_with_143(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_stops_the_server_with_128_plus_its_number(tmp_path, signum):
     video = stacked_video(tmp_path / "clip.avi", 200)
     server = Server(video, "--stacked", "vertical", "--calib", CALIB, "--preset", "fast", "--fps", 5,
                     port=free_port())
     server.listening()
     time.sleep(1.0)
     start = time.time()
-    server.proc.send_signal(signal.SIGTERM)
+    server.proc.send_signal(signum)
     rc = server.wait(30)
-    assert rc == 143 and time.time() - start < 3.0  # the bound catches a hang; the pair in flight is ~0.2 s
-    assert server.lines[-1] == "rresm-stream: error: stopped by SIGTERM", server.lines
+    assert rc == 128 + signum and time.time() - start < 3.0  # the bound catches a hang; a pair is ~0.2 s
+    assert server.lines[-1] == f"rresm-stream: error: stopped by {signal.Signals(signum).name}", server.lines
 
 
 def test_a_port_in_use_is_refused_in_one_line(tmp_path):
