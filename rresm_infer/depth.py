@@ -25,7 +25,9 @@ def image_evidence(image: np.ndarray) -> np.ndarray:
     img = np.asarray(image)
     if img.ndim == 2:
         img = img[..., None]
-    return (img.min(axis=2) < SATURATED_LEVEL) & (img.max(axis=2) > DARK_LEVEL)
+    # Channel by channel: numpy's min and max over a short last axis are many times slower.
+    channels = [img[..., c] for c in range(img.shape[2])]
+    return (np.minimum.reduce(channels) < SATURATED_LEVEL) & (np.maximum.reduce(channels) > DARK_LEVEL)
 
 
 def valid_disparity(

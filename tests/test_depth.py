@@ -72,3 +72,15 @@ def test_depth_statistics():
     assert depth_statistics(z) == {"min": 10.0, "median": 20.0, "max": 40.0, "valid_fraction": 0.75}
     assert depth_statistics(np.full((2, 2), np.nan))["median"] is None
     assert depth_statistics(None)["valid_fraction"] == 0.0
+
+
+def test_image_evidence_is_each_pixels_channel_rule():
+    """Against a loop over pixels: evidence = some channel below SATURATED_LEVEL and some above DARK_LEVEL."""
+    from rresm_infer.depth import DARK_LEVEL, SATURATED_LEVEL, image_evidence
+
+    rng = np.random.default_rng(5)
+    img = rng.choice(np.array([0, 5, 8, 9, 128, 249, 250, 255], np.uint8), (12, 10, 3))
+    want = np.array([[min(p) < SATURATED_LEVEL and max(p) > DARK_LEVEL for p in row] for row in img.tolist()])
+    np.testing.assert_array_equal(image_evidence(img), want)
+    grey = img[..., 0]
+    np.testing.assert_array_equal(image_evidence(grey), (grey < SATURATED_LEVEL) & (grey > DARK_LEVEL))
