@@ -440,6 +440,7 @@ _MIDDLEBURY_KEYS = ("cam0", "cam1", "doffs", "baseline", "width", "height")
 # Middlebury writes its values to 3 decimals: the two cameras of a rectified pair share f and cy, and doffs is
 # cx1 - cx0, to within that rounding.
 _MIDDLEBURY_TOL_PX = 0.01
+_MIDDLEBURY_PRINCIPAL_REACH = 10  # image sizes
 _MAX_MIDDLEBURY_BYTES = 64 * 1024  # the real files are ~200 bytes; a larger .txt is not one of them
 
 
@@ -493,6 +494,16 @@ def _middlebury_camera(values: dict[str, tuple[str, int]], key: str, path: Path)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or not np.allclose(K[2], (0.0, 0.0, 1.0)):
         raise CalibrationError(f"line {number}: {key} must be a camera matrix [f 0 cx; 0 f cy; 0 0 1], got "
                                f"{text[:60]!r}", path)
+    # The format has one focal length and no skew: anything else is not the rectified camera it describes.
+    if K[0, 1] != 0 or K[1, 0] != 0:
+        raise CalibrationError(f"line {number}: {key} has skew or shear ({K[0, 1]:g}, {K[1, 0]:g}); a rectified "
+                               "camera is [f 0 cx; 0 f cy; 0 0 1]", path)
+    if abs(K[0, 0] - K[1, 1]) > _MIDDLEBURY_TOL_PX:
+        raise CalibrationError(f"line {number}: {key} has fx {K[0, 0]:g} and fy {K[1, 1]:g}; the format has one "
+                               "focal length f", path)
+    problem = range_problem("focal length", K[0, 0], FOCAL_RANGE_PX, "px")
+    if problem is not None:
+        raise CalibrationError(f"line {number}: {key}: {problem}", path)
     return K
 
 
@@ -505,6 +516,13 @@ def _rectified_from_middlebury(values: dict[str, tuple[str, int]], path: Path) -
         raise CalibrationError(
             f"cam0 and cam1 differ in focal length ({K0[0, 0]:g}, {K1[0, 0]:g}) or cy ({K0[1, 2]:g}, "
             f"{K1[1, 2]:g}): not a rectified pair", path)
+    for key, K in (("cam0", K0), ("cam1", K1)):
+        # Rectification can move a principal point off the image, but not by ten times the image's own size.
+        w, h = size
+        reach = _MIDDLEBURY_PRINCIPAL_REACH * max(w, h)
+        if not (abs(K[0, 2]) <= reach and abs(K[1, 2]) <= reach):
+            raise CalibrationError(f"{key}'s principal point ({K[0, 2]:g}, {K[1, 2]:g}) lies far outside the "
+                                   f"{w}x{h} image", path)
     if abs((K1[0, 2] - K0[0, 2]) - doffs) > _MIDDLEBURY_TOL_PX:
         raise CalibrationError(
             f"doffs {doffs:g} is not cam1's cx minus cam0's ({K1[0, 2]:g} - {K0[0, 2]:g} = "

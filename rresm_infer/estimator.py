@@ -22,7 +22,8 @@ from typing import Mapping
 import cv2
 import numpy as np
 
-from .alignment import AlignmentCheck, RowFit, aligned_right, check_alignment, identical_views_warning
+from .alignment import (DEFAULT_THRESHOLD_PX, AlignmentCheck, RowFit, aligned_right, check_alignment,
+                        identical_views_warning)
 from .calibration import RectifiedCalibration, StereoCalibration, doffs_problem, geometry_problem, read_calibration
 from .cascade import DEFAULT_PRESET, LATENCY_LADDER, PRESETS, Preset, budget_size, check_preset, pyramid, refine_up
 from .depth import depth_and_valid, image_evidence, points_from_disparity, q_matrix, valid_disparity
@@ -243,19 +244,25 @@ class DepthEstimator:
         if min_network_side is not None and (isinstance(min_network_side, bool) or min_network_side < 0
                                              or not isinstance(min_network_side, (int, np.integer))):
             raise ValueError(f"min_network_side must be a non-negative integer or None, got {min_network_side!r}")
-        if not (0.0 <= min_confidence <= 1.0):  # also refuses NaN
-            raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence}")
+        if not (isinstance(min_confidence, (int, float, np.number)) and not isinstance(min_confidence, bool)
+                and 0.0 <= min_confidence <= 1.0):  # also refuses NaN, a string and None
+            raise ValueError(f"min_confidence must be a number in [0, 1], got {min_confidence!r}")
         self.min_confidence = float(min_confidence)
         if target_disparity is not None and not (isinstance(target_disparity, (int, float, np.number))
-                                                 and not isinstance(target_disparity, bool) and target_disparity > 0):
-            raise ValueError(f"target_disparity must be a positive number of pixels or None, got {target_disparity!r}")
+                                                 and not isinstance(target_disparity, bool)
+                                                 and 0 < target_disparity < float("inf")):
+            raise ValueError(f"target_disparity must be a positive, finite number of pixels or None, got "
+                             f"{target_disparity!r}")
         self.target_disparity = None if target_disparity is None else float(target_disparity)
         self.max_pixels = check_max_pixels(max_pixels)  # per view; see rresm_infer.images
         self.alignment_check = bool(alignment_check)
+        if align_rows is None:  # what result.rows is after a pair with too few features: fit every pair
+            align_rows = True
         if not isinstance(align_rows, (bool, np.bool_, RowFit)):
-            raise ValueError(f"align_rows must be True, False or a RowFit (a result's rows), got {align_rows!r}")
+            raise ValueError(f"align_rows must be True, False, None or a RowFit (a result's rows), got {align_rows!r}")
         self.align_rows = True if isinstance(align_rows, RowFit) else bool(align_rows)
-        self.fixed_rows: RowFit | None = align_rows if isinstance(align_rows, RowFit) else None
+        self.fixed_rows: RowFit | None = _checked_fit(align_rows, "align_rows") if isinstance(align_rows, RowFit) \
+            else None
         self.color_order = check_color_order(color_order)
         self.preset = _speed_choice(preset, scale, latency_ms)
         self.scale = 1.0 if scale is None else float(scale)
@@ -349,7 +356,7 @@ class DepthEstimator:
         ``align_rows=False``."""
         if rows is not None and not isinstance(rows, RowFit):
             raise ValueError(f"rows must be a RowFit (a result's rows) or None, got {rows!r}")
-        fit = rows or self.fixed_rows
+        fit = _checked_fit(rows, "rows") if rows is not None else self.fixed_rows
         left_img, right_img = self._load(left, right, fit)
         h, w = left_img.shape[:2]
         result = self._predict(left_img, right_img, self.network_size(w, h), self._preset(w, h), fit)
@@ -592,6 +599,19 @@ class DepthEstimator:
         """uint8 H x W x 3 (estimator order) -> float32 1 x 3 x h x w RGB in [0, 1]."""
         rgb = convert_color_order(resize_image(image, size), self.color_order, "RGB")
         return (np.transpose(rgb, (2, 0, 1))[None].astype(np.float32)) / np.float32(255.0)
+
+
+def _checked_fit(fit: RowFit, name: str) -> RowFit:
+    """A row fit given to be applied: refused where it could not be (non-finite terms) or would not be (beyond the
+    alignment threshold: the calibration does not fit), rather than silently left out. One under 0.1 px is taken:
+    it moves nothing, as a fitted one would not."""
+    terms = (fit.offset_px, fit.tilt_px, fit.stretch_px)
+    if not all(np.isfinite(terms)) or fit.width < 1 or fit.height < 1:
+        raise ValueError(f"{name}: the row fit's terms must be finite and its size positive, got {fit!r}")
+    if fit.largest_px > DEFAULT_THRESHOLD_PX:
+        raise ValueError(f"{name}: the row fit reaches {fit.largest_px:.2f} px, beyond the {DEFAULT_THRESHOLD_PX:g} px "
+                         "a re-alignment corrects (there the calibration does not fit the images)")
+    return fit
 
 
 def _speed_choice(preset: str | None, scale: float | None, latency_ms: float | None) -> str | None:

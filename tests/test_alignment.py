@@ -255,7 +255,7 @@ def test_a_given_row_fit_of_another_size_or_a_wrong_type_is_refused(model_factor
         DepthEstimator(model).predict(tmp_path / "l.png", tmp_path / "r.png", rows=fit)
     with pytest.raises(ValueError, match="rows must be a RowFit"):
         DepthEstimator(model).predict(tmp_path / "l.png", tmp_path / "r.png", rows=fit.as_dict())
-    with pytest.raises(ValueError, match="align_rows must be True, False or a RowFit"):
+    with pytest.raises(ValueError, match="align_rows must be True, False, None or a RowFit"):
         DepthEstimator(model, align_rows=fit.as_dict())
     assert DepthEstimator(model, align_rows=np.bool_(False)).align_rows is False
 
@@ -303,3 +303,35 @@ def test_motorcycle_rows_and_what_realigning_them_gives_sgbm(shared_data):
     before = disparity_metrics(sgbm_with_confidence(s.left, s.right, SGBMConfig())[0], s.gt).epe
     after = disparity_metrics(sgbm_with_confidence(s.left, aligned, SGBMConfig())[0], s.gt).epe
     assert after < before - 0.03
+
+
+@pytest.mark.parametrize("fit, message", [
+    (RowFit(offset_px=5.0, tilt_px=0.0, stretch_px=0.0, width=320, height=256, inliers=50, residual_px=0.1),
+     "reaches 5.00 px, beyond the 2 px"),
+    (RowFit(offset_px=float("nan"), tilt_px=0.0, stretch_px=0.0, width=320, height=256, inliers=50, residual_px=0.1),
+     "terms must be finite"),
+])
+def test_a_row_fit_that_would_not_be_applied_is_refused_not_ignored(model_factory, fit, message):
+    """A given fit of 5 px or NaN used to be carried and silently not applied."""
+    model = model_factory()
+    with pytest.raises(ValueError, match=f"align_rows: the row fit.*{message}" if "reaches" in message
+                       else f"align_rows: .*{message}"):
+        DepthEstimator(model, align_rows=fit)
+    grey = texture(256, 320, seed=11)
+    with pytest.raises(ValueError, match=f"rows: .*{message}"):
+        DepthEstimator(model, min_network_side=0).predict(grey, grey, rows=fit)
+
+
+def test_align_rows_none_fits_every_pair(model_factory):
+    """None is what result.rows is after a pair with too few features: passed on, it means fit each pair."""
+    est = DepthEstimator(model_factory(), align_rows=None)
+    assert est.align_rows is True and est.fixed_rows is None
+
+
+@pytest.mark.parametrize("kwargs, name", [
+    ({"min_confidence": "0.5"}, "min_confidence"), ({"min_confidence": None}, "min_confidence"),
+    ({"target_disparity": float("inf")}, "target_disparity"),
+])
+def test_bad_constructor_values_are_value_errors_naming_the_argument(model_factory, kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        DepthEstimator(model_factory(), **kwargs)

@@ -231,55 +231,60 @@ def test_without_pyigtl_the_extra_is_named_in_one_line(tmp_path):
     assert done.stderr.strip() == "rresm-stream: error: rresm-stream needs pyigtl: pip install 'rresm-infer[stream]'"
 
 
-def rss_mb() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
+SOAK = """
+import json, os, sys, time
+import cv2, numpy as np, pyigtl
+from rresm_infer import DepthEstimator
+from rresm_infer.igtl import Publisher, frame_messages
+from rresm_infer.live import LiveDepth
+
+def rss_mb():
+    for line in open("/proc/self/status"):
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
-    raise AssertionError("no VmRSS")
+
+seconds, port, sample, calib = float(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
+left, right = cv2.imread(sample + "/left.png"), cv2.imread(sample + "/right.png")
+
+def camera():
+    end, i = time.time() + seconds, 0
+    while time.time() < end:
+        yield i, left, right
+        i += 1
+
+publisher = Publisher(port)
+client = pyigtl.OpenIGTLinkClient("127.0.0.1", port)
+live = LiveDepth(DepthEstimator(calibration=calib, preset="fast"), camera(), fps=30.0)
+computes, received, rss_at_10, start = [], 0, None, time.time()
+for result in live:
+    publisher.publish(frame_messages(result))
+    computes.append(sum(result.result.timings.values()))
+    received += sum(m.device_name == "RRESM_Depth" for m in client.get_latest_messages())
+    if rss_at_10 is None and time.time() - start > 10:
+        rss_at_10 = rss_mb()
+client.stop()
+publisher.close()
+print(json.dumps({"growth_mb": rss_mb() - rss_at_10, "median_compute_ms": float(np.median(computes)),
+                  "median_latency_ms": live.median_latency_ms, "read": live.slot.read, "computed": live.computed,
+                  "dropped": live.slot.dropped, "received": received, "sent": publisher.sent}))
+"""
 
 
 @pytest.mark.slow
 def test_soak_a_source_faster_than_the_estimator_for_a_minute():
     """The sample pair as a 30 fps camera for RRESM_SOAK_SECONDS (60), through LiveDepth and the OpenIGTLink
-    publisher to a pyigtl client on 127.0.0.1: latency stays within two frame times of the compute time, memory
-    stays flat after the first 10 s, and every frame is either computed or counted as dropped."""
-    from rresm_infer import DepthEstimator
-    from rresm_infer.igtl import Publisher, frame_messages
-
+    publisher to a pyigtl client on 127.0.0.1, in a process of its own (so that its memory is its own): latency
+    stays within two frame times of the compute time, memory stays flat after the first 10 s, and every frame is
+    either computed or counted as dropped."""
     seconds = float(os.environ.get("RRESM_SOAK_SECONDS", "60"))
-    left, right = cv2.imread(str(SAMPLE / "left.png")), cv2.imread(str(SAMPLE / "right.png"))
-    fps = 30.0
-
-    def camera():
-        end = time.time() + seconds
-        i = 0
-        while time.time() < end:
-            yield i, left, right
-            i += 1
-
-    port = free_port()
-    publisher = Publisher(port)
-    client = pyigtl.OpenIGTLinkClient("127.0.0.1", port)
-    received = 0  # counted, not kept: each depth image is 1.3 MB
-    live = LiveDepth(DepthEstimator(calibration=CALIB, preset="fast"), camera(), fps=fps)
-    computes, rss_at_10 = [], None
-    start = time.time()
-    try:
-        for result in live:
-            publisher.publish(frame_messages(result))
-            computes.append(sum(result.result.timings.values()))
-            received += sum(m.device_name == "RRESM_Depth" for m in client.get_latest_messages())
-            if rss_at_10 is None and time.time() - start > 10:
-                rss_at_10 = rss_mb()
-    finally:
-        client.stop()
-        publisher.close()
-    growth = rss_mb() - rss_at_10
-    median_compute = float(np.median(computes))
-    assert live.median_latency_ms <= median_compute + 2 * 1000 / fps + 20, (live.median_latency_ms, median_compute)
-    assert growth < 50, growth
-    assert live.slot.read == live.computed + live.slot.dropped and live.slot.dropped > live.computed
-    assert received > 0.5 * live.computed and publisher.sent > 0.5 * live.computed
+    done = subprocess.run([sys.executable, "-c", SOAK, str(seconds), str(free_port()), str(SAMPLE), str(CALIB)],
+                          capture_output=True, text=True, timeout=seconds + 120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    stats = json.loads(done.stdout.strip().splitlines()[-1])
+    assert stats["median_latency_ms"] <= stats["median_compute_ms"] + 2 * 1000 / 30 + 20, stats
+    assert stats["growth_mb"] < 50, stats
+    assert stats["read"] == stats["computed"] + stats["dropped"] and stats["dropped"] > stats["computed"], stats
+    assert stats["received"] > 0.5 * stats["computed"] and stats["sent"] > 0.5 * stats["computed"], stats
 
 
 def test_the_example_client_prints_each_frames_median(tmp_path):

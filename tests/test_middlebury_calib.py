@@ -1,5 +1,6 @@
 """Middlebury's calib.txt as a calibration: a rectified pair, depth = baseline * f / (d + doffs)."""
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -157,7 +158,7 @@ MALFORMED = [
     (CALIB.replace("baseline=150.0", "baseline=nan"), r"line 4: baseline must be a finite number"),
     (CALIB + "width=97\n", r"key 'width' appears twice \(lines 5 and 11\)"),
     (CALIB.replace("doffs=40.5", "doffs=12"), r"doffs 12 is not cam1's cx minus cam0's \(340.75 - 300.25 = 40.5\)"),
-    (CALIB.replace(f"[{F} 0 {CX1}", f"[{F + 3} 0 {CX1}"), "cam0 and cam1 differ in focal length"),
+    (CALIB.replace(f"[{F} 0 {CX1}; 0 {F}", f"[{F + 3} 0 {CX1}; 0 {F + 3}"), "cam0 and cam1 differ in focal length"),
     (CALIB.replace("height=64", "height=64.5"), "image size must be two positive integers"),
     (CALIB.replace("baseline=150.0", "baseline=0.15"), "baseline 0.15 mm is outside the plausible range"),
     ("", "calibration file is empty"),
@@ -200,3 +201,24 @@ def test_the_package_exports_the_calibration_reader():
     assert rresm_infer.read_calibration is calibration.read_calibration
     assert rresm_infer.RectifiedCalibration is calibration.RectifiedCalibration
     assert {"read_calibration", "RectifiedCalibration"} <= set(rresm_infer.__all__)
+
+
+@pytest.mark.parametrize("cam0, message", [
+    (f"[{F} 50 {CX0}; 0 {F} {CY}; 0 0 1]", "has skew or shear (50, 0)"),
+    (f"[{F} 0 {CX0}; 3 {F} {CY}; 0 0 1]", "has skew or shear (0, 3)"),
+    (f"[{F} 0 {CX0}; 0 900 {CY}; 0 0 1]", f"has fx {F:g} and fy 900; the format has one focal length"),
+    (f"[{F} 0 1e9; 0 {F} {CY}; 0 0 1]", "principal point (1e+09, 24) lies far outside the 96x64 image"),
+    (f"[0.5 0 {CX0}; 0 0.5 {CY}; 0 0 1]", "focal length"),
+])
+def test_camera_matrices_the_format_cannot_mean_are_refused(tmp_path, cam0, message):
+    """Only the last row was checked: skew, fy against fx, shear and an absurd principal point were accepted (the
+    PLY then held x from -8e8 mm). cam1 follows cam0 where the test bends it, so only the bent term differs."""
+    cam1 = cam0.replace(f"{CX0}", f"{CX1}") if "1e9" not in cam0 else f"[{F} 0 {CX1}; 0 {F} {CY}; 0 0 1]"
+    text = CALIB.replace(f"cam0=[{F} 0 {CX0}; 0 {F} {CY}; 0 0 1]", f"cam0={cam0}").replace(
+        f"cam1=[{F} 0 {CX1}; 0 {F} {CY}; 0 0 1]", f"cam1={cam1}")
+    path = write(tmp_path / "calib.txt", text)
+    with pytest.raises(CalibrationError, match=re.escape(message)):
+        read_calibration(path)
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, [str(path), str(path), "--calib", str(path), "-o", str(out)])
+    assert result.exit_code == 2 and "calib.txt" in result.output and message.split(" (")[0] in result.output
