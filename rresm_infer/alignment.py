@@ -363,7 +363,7 @@ def fit_rows(
     # Corners from a copy at most _ROW_FIT_CORNER_WIDTH wide (the detector is the costliest step at full size);
     # LK then tracks them from there at the finer size.
     corner_width = min(size[0], _ROW_FIT_CORNER_WIDTH)
-    corner_size = (corner_width, round(size[1] * corner_width / size[0]))
+    corner_size = (corner_width, max(1, round(size[1] * corner_width / size[0])))  # a 2x4000 pair rounds to 0
     to_fine = size[0] / corner_width
     coarse = cv2.resize(grey_l, corner_size, interpolation=cv2.INTER_AREA) if to_fine > 1 else grey_l
     coarse_mask = cv2.resize(mask, corner_size, interpolation=cv2.INTER_NEAREST) if to_fine > 1 else mask

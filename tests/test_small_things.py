@@ -193,3 +193,18 @@ def test_a_videos_progress_bar_knows_its_length(constant_model, tmp_path):
                            "-o", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "4/4" in done.stderr
+
+
+def test_a_2_by_4000_pair_runs_instead_of_an_internal_error(constant_model, tmp_path):
+    """The row fit's corner copy of a very wide pair rounded to 0 rows: cv2.resize failed, exit 1."""
+    import subprocess
+    import sys
+
+    rng = np.random.default_rng(0)
+    for name in ("l.png", "r.png"):
+        cv2.imwrite(str(tmp_path / name), rng.integers(0, 256, (2, 4000, 3), dtype=np.uint8))
+    done = subprocess.run([sys.executable, "-m", "rresm_infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"),
+                           "--model", str(constant_model), "--focal-px", "500", "--baseline-mm", "4",
+                           "-o", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "internal error" not in done.stderr and "alignment not verifiable" in done.stderr
