@@ -113,12 +113,13 @@ def refine_up(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, levels
         level_left = resize_image(left, size)
         disparity, agreement = refine(level_left, resize_image(right, size), d, settings, color_order)
         timings[f"refine_{size[0]}x{size[1]}"] = (time.perf_counter() - start) * 1e3
-    if size[0] * size[1] <= snap_pixels:
+    top = levels[-1]
+    if top[0] * top[1] <= snap_pixels:
         start = time.perf_counter()
         disparity = snap(disparity, level_left)
         timings["snap"] = (time.perf_counter() - start) * 1e3
     size = (left.shape[1], left.shape[0])
-    if levels[-1] != size:
+    if top != size:
         start = time.perf_counter()
         disparity = resize_disparity(disparity, size)
         agreement = cv2.resize(agreement, size, interpolation=cv2.INTER_LINEAR)

@@ -23,7 +23,7 @@ import numpy as np
 from .alignment import RowFit
 from .errors import ImageError
 from .estimator import DepthEstimator, StereoResult
-from .stream import is_video, iter_stereo_video, split_stacked
+from .stream import frame_rate, is_video, iter_stereo_video, split_stacked
 
 # How many recent latencies the statistics keep: enough for a stable median, a fixed amount of memory.
 LATENCY_WINDOW = 256
@@ -101,16 +101,7 @@ def source_frames(left: str | Path | int, right: str | Path | int | None = None,
         return _folder_frames(left, Path(right)), None
     if not is_video(left):
         raise ImageError("is neither a video, a folder nor a camera index", left)
-    return iter_stereo_video(left, right, stacked), _frame_rate(left)
-
-
-def _frame_rate(video: Path) -> float | None:
-    cap = cv2.VideoCapture(str(video))
-    try:
-        fps = float(cap.get(cv2.CAP_PROP_FPS)) if cap.isOpened() else 0.0
-    finally:
-        cap.release()
-    return fps if 0 < fps < 1000 else None
+    return iter_stereo_video(left, right, stacked), frame_rate(left)
 
 
 def _camera_frames(left: int, right: int | None, stacked: str | None) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:

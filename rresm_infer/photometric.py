@@ -10,6 +10,7 @@ softmax over offsets whose temperature follows each pixel's cost spread.
 """
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -108,14 +109,32 @@ def refine(left: np.ndarray, right: np.ndarray, disparity: np.ndarray,
 
 def run_parallel(work: Callable[[T], None], items: Sequence[T], threads: int | None = None) -> None:
     """``work`` on every item, on ``threads`` threads (None: OpenCV's thread count). numpy and OpenCV release the
-    GIL in their loops, so pieces of one image run on both cores; each item writes its own part of the output."""
+    GIL in their loops, so pieces of one image run on both cores; each item writes its own part of the output.
+    The default's threads live as long as the process: a pool per call would start threads for every level of
+    every frame."""
     workers = max(1, cv2.getNumThreads() if threads is None else int(threads))
     if workers == 1 or len(items) == 1:
         for item in items:
             work(item)
         return
+    if threads is None:
+        list(_shared_pool(workers).map(work, items))
+        return
     with ThreadPoolExecutor(workers) as pool:
         list(pool.map(work, items))
+
+
+_pools: dict[int, ThreadPoolExecutor] = {}
+_pools_lock = threading.Lock()
+
+
+def _shared_pool(workers: int) -> ThreadPoolExecutor:
+    """One pool per thread count for every caller (several estimators, several threads): its work items never wait
+    on the pool, so callers sharing it cannot deadlock."""
+    with _pools_lock:
+        if workers not in _pools:
+            _pools[workers] = ThreadPoolExecutor(workers, thread_name_prefix="rresm-refine")
+        return _pools[workers]
 
 
 def _box(x: np.ndarray, size: int) -> np.ndarray:

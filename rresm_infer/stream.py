@@ -34,18 +34,29 @@ def _open(path: Path) -> Iterator[cv2.VideoCapture]:
         cap.release()
 
 
-def frame_count(path: str | Path) -> int | None:
-    """The number of frames the container says it holds (for a progress bar's total); None where it says none or
-    the file is no regular file (which reading it then reports)."""
+def _container_says(path: str | Path, prop: int) -> float:
+    """A property the video's container states (0 where it states none, or the file is no regular file, which
+    reading it then reports)."""
     path = Path(path)
     if not path.is_file():
-        return None
+        return 0.0
     cap = cv2.VideoCapture(str(path))
     try:
-        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+        return float(cap.get(prop)) if cap.isOpened() else 0.0
     finally:
         cap.release()
+
+
+def frame_count(path: str | Path) -> int | None:
+    """The number of frames the container says it holds (for a progress bar's total), or None."""
+    count = int(_container_says(path, cv2.CAP_PROP_FRAME_COUNT))
     return count if count > 0 else None
+
+
+def frame_rate(path: str | Path) -> float | None:
+    """The frame rate the container states (a file played as its camera gave it), or None."""
+    fps = _container_says(path, cv2.CAP_PROP_FPS)
+    return fps if 0 < fps < 1000 else None
 
 
 def split_stacked(frame: np.ndarray, stacked: str) -> tuple[np.ndarray, np.ndarray]:
