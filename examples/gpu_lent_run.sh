@@ -4,11 +4,7 @@
 #
 # The prepared command, with the device tool (one call; about 9.5 min of its 10; device time ~11.5 of 15 min):
 #     run(command="bash examples/gpu_lent_run.sh", timeout_s=600)
-# Before it: the tracked tree is 108 MB and only 64 MiB travels, so move the two ONNX files out of the checkout
-# for that call and back after it (the .pt, 35 MB, travels as a tracked file; the check exports the reference graph
-# from it there):
-#     mkdir -p /tmp/aside && mv models/rresm_default.onnx models/rresm_default_openvino.onnx /tmp/aside/
-#     ... run(...) ...;  mv /tmp/aside/*.onnx models/
+# The tracked tree (about 40 MB, the two model files 36 MB of it) travels whole within the 64 MiB a call carries.
 # Back from $OUT (7 files, each under 16 MiB): gpu_check.json, run_log.txt, burst.json, burst_log.csv,
 # burst_model.pt.000-.002. Then here: python -m export.gpu_burst assemble FILES_AT --out burst_model.pt
 # CHECK_S (seconds, default 230) and BURST_MIN (minutes, default 5) resize the two steps; CHECK_ARGS and BURST_ARGS

@@ -8,11 +8,12 @@ The graph's contract, which the runtime relies on:
           ``confidence``: float32 [N, 1, H, W] in [0, 1], the same grid (export/rresm.py's confidence_definition)
   ``metadata_props``: model_name, model_version, config, config_json, max_disparity, pad_multiple, input_color_order,
   input_range, source_checkpoint_sha256, training_data, training_steps, min_network_side, confidence_definition,
-  graph_rewrites
+  graph_rewrites, initializer_storage
 Only the standard ONNX domain, no Loop / Scan / If, opset 17. The traced graph goes through
 ``rresm_infer.tools.optimize`` before it is written (ConvTranspose3d as a sub-pixel Conv, the 16 -> 1 head conv as tap
-convolutions: onnxruntime's CPU provider ran the plain trace 1.1-1.2x slower), so ``--verify`` checks the graph that
-ships.
+convolutions: onnxruntime's CPU provider ran the plain trace 1.1-1.2x slower) and ``rresm_infer.tools.half_storage``
+(the large weights stored as float16, cast back to float32 at load: half the file), so ``--verify`` checks the graph
+that ships.
 """
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ import numpy as np
 import onnx
 import torch
 
+from rresm_infer.tools.half_storage import half_storage
 from rresm_infer.tools.optimize import optimize_model
 
 from .config import RRESMConfig
@@ -44,6 +46,9 @@ PARITY_P99_PX, PARITY_MAX_PX = 1e-3, 0.05
 RECOMMENDED_MIN_SIDE_PX = 512
 # The confidence is a sum of softmax probabilities, upstream of the refinement: float rounding only.
 PARITY_CONFIDENCE_MAX = 1e-3
+# Float16 storage rounds the BatchNorm-folded weights (2^-11 relative); on the shipped weights it moves Motorcycle's
+# disparity by about 3e-4 px on average, so this bound is an order of magnitude above what it does.
+STORAGE_MEAN_PX = 5e-3
 FORBIDDEN_OPS = {"Loop", "Scan", "If"}
 INPUT_NAMES, OUTPUT_NAMES = ("left", "right"), ("disparity", "confidence")
 OUTPUT_NAME = OUTPUT_NAMES[0]
@@ -66,13 +71,14 @@ def deployed_parameter_count(model: RRESM) -> int:
 
 
 def export_model(model: RRESM, path: str | Path, metadata: dict[str, str], sample_size: tuple[int, int] | None = None,
-                 rewrites: bool = True) -> onnx.ModelProto:
+                 rewrites: bool = True, float16_storage: bool = True) -> onnx.ModelProto:
     """Trace ``model`` to ``path`` with dynamic N, H, W; then add metadata, apply ``rresm_infer.tools.optimize``'s rewrites
     (the same numbers, computed the way onnxruntime's CPU provider runs fastest) and check the contract.
 
     ``rewrites=False`` writes the traced graph as it is, for runtimes with kernels of their own for what the rewrites
     replace: OpenVINO runs the plain graph's ConvTranspose3d 1.2-1.5x faster than the sub-pixel Conv onnxruntime
-    needs (whose zero-padded kernel has 2.4x the multiply-adds)."""
+    needs (whose zero-padded kernel has 2.4x the multiply-adds). ``float16_storage=False`` keeps every initializer
+    float32 (twice the file, weights to the last bit of the checkpoint)."""
     path = Path(path)
     multiple = model.config.pad_multiple
     h, w = sample_size or (2 * multiple, 7 * multiple)
@@ -91,6 +97,8 @@ def export_model(model: RRESM, path: str | Path, metadata: dict[str, str], sampl
         graph.metadata_props.append(onnx.StringStringEntryProto(key=key, value=str(value)))
     if rewrites:
         graph, _ = optimize_model(graph)
+    if float16_storage:
+        graph, _ = half_storage(graph)
     check_graph(graph)
     tmp_final = path.with_suffix(".part")
     onnx.save(graph, str(tmp_final))
@@ -186,7 +194,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--version", default="0.1.0")
     p.add_argument("--plain", action="store_true",
-                   help="skip rresm_infer.tools.optimize's rewrites: the graph for OpenVINO (models/rresm_default_openvino.onnx)")
+                   help="skip rresm_infer.tools.optimize's rewrites (OpenVINO runs the traced ConvTranspose3d "
+                        "faster; rresm-bench runs a <stem>_openvino.onnx beside the model with it)")
+    p.add_argument("--float32-storage", action="store_true",
+                   help="store every weight as float32 (the default stores the large ones as float16: half the file)")
     p.add_argument("--verify", action="store_true",
                    help="parity against PyTorch on random pairs at two sizes and on the real pair of --real")
     p.add_argument("--real", default=str(Path(__file__).resolve().parents[1].parent / "shared" / "data" /
@@ -195,28 +206,59 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     ckpt = load_checkpoint(args.checkpoint)
     model = build_model(ckpt).eval()
-    graph = export_model(model, args.out, checkpoint_metadata(args.checkpoint, ckpt, args.version),
-                         rewrites=not args.plain)
+    metadata = checkpoint_metadata(args.checkpoint, ckpt, args.version)
+    graph = export_model(model, args.out, metadata, rewrites=not args.plain, float16_storage=not args.float32_storage)
     size, params = Path(args.out).stat().st_size, deployed_parameter_count(model)
     print(f"wrote {args.out}: {size / 1e6:.2f} MB, {params} deployed parameters ({size / (4 * params):.3f} x 4 B each), "
           f"{len(graph.graph.node)} nodes")
     if args.verify:
-        m = model.config.pad_multiple
-        rng = np.random.default_rng(0)
-        pairs = [tuple(rng.random((1, 3, h, w), dtype=np.float32) for _ in range(2)) for h, w in ((4 * m, 6 * m), (5 * m, 8 * m))]
-        names = [f"random {p[0].shape[2]}x{p[0].shape[3]}" for p in pairs]
-        if (Path(args.real) / "im0.png").exists():
-            pairs.append(real_pair(args.real, m))
-            names.append(f"{Path(args.real).name} {pairs[-1][0].shape[2]}x{pairs[-1][0].shape[3]}")
-        else:
-            print(f"{args.real}: absent, real-pair parity skipped")
-        diffs = parity(model, args.out, pairs)
+        verify(model, Path(args.out), args.real, float16_storage=not args.float32_storage, metadata=metadata,
+               rewrites=not args.plain)
+
+
+def verify(model: RRESM, out: Path, real: str, float16_storage: bool, metadata: dict[str, str], rewrites: bool) -> None:
+    """Parity of the graph's arithmetic with PyTorch on random pairs at two sizes and on the real pair; with float16
+    storage, on a float32-storage export of the same weights (the float16 rounding of the BatchNorm-folded weights
+    is no parity error), and the storage's own disparity change on the real pair beside it."""
+    m = model.config.pad_multiple
+    rng = np.random.default_rng(0)
+    pairs = [tuple(rng.random((1, 3, h, w), dtype=np.float32) for _ in range(2)) for h, w in ((4 * m, 6 * m), (5 * m, 8 * m))]
+    names = [f"random {p[0].shape[2]}x{p[0].shape[3]}" for p in pairs]
+    if (Path(real) / "im0.png").exists():
+        pairs.append(real_pair(real, m))
+        names.append(f"{Path(real).name} {pairs[-1][0].shape[2]}x{pairs[-1][0].shape[3]}")
+    else:
+        print(f"{real}: absent, real-pair parity skipped")
+    reference = out.with_suffix(".float32.onnx") if float16_storage else out
+    if float16_storage:
+        export_model(model, reference, metadata, rewrites=rewrites, float16_storage=False)
+    try:
+        diffs = parity(model, reference, pairs)
         print("|disparity difference| px, max / 99th percentile; |confidence difference| max:",
               ", ".join(f"{n}: {d.max:.2e} / {d.p99:.2e}; {d.confidence_max:.2e}" for n, d in zip(names, diffs)))
         if not all(d.ok() for d in diffs):
-            raise SystemExit(f"{args.out}: parity above {PARITY_MAX_PX:g} px max or {PARITY_P99_PX:g} px on 99 % of "
-                             f"pixels, or confidence above {PARITY_CONFIDENCE_MAX:g}")
+            raise SystemExit(f"{reference}: parity above {PARITY_MAX_PX:g} px max or {PARITY_P99_PX:g} px on 99 % "
+                             f"of pixels, or confidence above {PARITY_CONFIDENCE_MAX:g}")
+        if float16_storage and len(pairs) == 3:
+            change = graph_difference(reference, out, pairs[-1])
+            print(f"float16 storage on {names[-1]}: |disparity change| mean {change.mean():.2e}, "
+                  f"99th percentile {np.percentile(change, 99):.2e}, max {change.max():.2e} px")
+            if change.mean() > STORAGE_MEAN_PX:
+                raise SystemExit(f"{out}: float16 storage moves the real pair's disparity by {change.mean():.2e} px "
+                                 f"on average (bound {STORAGE_MEAN_PX:g})")
+    finally:
+        if float16_storage:
+            reference.unlink(missing_ok=True)
 
+
+def graph_difference(a: Path, b: Path, pair: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """|disparity of graph a - of graph b| on one pair, both through onnxruntime's CPU provider."""
+    import onnxruntime as ort
+
+    feeds = {"left": pair[0], "right": pair[1]}
+    runs = [ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).run([OUTPUT_NAMES[0]], feeds)[0]
+            for p in (a, b)]
+    return np.abs(runs[0] - runs[1])
 
 if __name__ == "__main__":
     main()

@@ -277,7 +277,7 @@ class DepthEstimator:
         self.focal_px = None if geometry is None else geometry.focal_px
         self.baseline_mm = None if geometry is None else geometry.baseline_mm
         self.doffs_px = None if geometry is None else geometry.doffs_px
-        self.model_path = Path(model) if model is not None else default_model_path(providers)
+        self.model_path = Path(model) if model is not None else default_model_path()
         self.session = open_session(
             self.model_path, providers=providers, intra_op_threads=intra_op_threads,
             trt_fp16_enable=trt_fp16_enable, trt_engine_cache_path=trt_engine_cache_path, io_binding=io_binding,

@@ -422,9 +422,6 @@ def _first_line(e: BaseException) -> str:
 
 DEFAULT_MODEL_FILE = "rresm_default.onnx"
 DEFAULT_MODEL_CARD = "rresm_default.json"
-# The same weights exported without rresm_infer.tools.optimize's rewrites (export_onnx --plain): OpenVINO has its own 3-D
-# transposed-convolution kernels and runs this graph faster than the one rewritten for onnxruntime.
-DEFAULT_OPENVINO_MODEL_FILE = "rresm_default_openvino.onnx"
 
 
 def models_folder() -> Path:
@@ -440,14 +437,12 @@ def models_folder() -> Path:
     return folder if folder.is_dir() else fallback
 
 
-def default_model_path(providers: str | Sequence[ProviderSpec] = "auto") -> Path:
-    """The default model for ``providers``, checked against the sha256 and size in its model card: the OpenVINO
-    graph for ``"openvino"``/``"openvino-bf16"`` where it is installed, else the onnxruntime one."""
+def default_model_path() -> Path:
+    """The shipped model, checked against the sha256 and size in its model card. Every runtime loads this one graph:
+    OpenVINO too, which would run the ConvTranspose3d of a graph exported without the rewrites (``--plain``) a little
+    faster, but not enough to ship the weights twice (docs/openvino.md)."""
     folder = models_folder()
     onnx_path, card_path = folder / DEFAULT_MODEL_FILE, folder / DEFAULT_MODEL_CARD
-    if isinstance(providers, str) and providers.lower() in OPENVINO_PROVIDERS and (
-            folder / DEFAULT_OPENVINO_MODEL_FILE).is_file():
-        onnx_path = folder / DEFAULT_OPENVINO_MODEL_FILE
     if not onnx_path.is_file():
         raise ModelError(
             f"no default model is installed (expected {DEFAULT_MODEL_FILE}); give a model path (--model)", folder

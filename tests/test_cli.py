@@ -303,4 +303,4 @@ def test_rresm_eval_defaults_to_the_installed_model(tmp_path):
     res = CliRunner().invoke(eval_main, [str(scene), "--out", str(tmp_path / "out"), "--provider", "cpu"])
     assert res.exit_code == 0, res.output
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert summary["model"] == str(default_model_path("cpu")) and summary["methods"]["model"]["pairs"] == 1
+    assert summary["model"] == str(default_model_path()) and summary["methods"]["model"]["pairs"] == 1

@@ -6,20 +6,26 @@ import onnx
 import pytest
 import torch
 
+from export.average_checkpoints import half_precision
 from export.config import get_config
 from export.export_onnx import (PARITY_CONFIDENCE_MAX, check_graph, checkpoint_metadata, deployed_parameter_count,
                                 export_model, parity, real_pair)
 from export.rresm import RRESM, confidence_definition
 from export.train import file_sha256, load_checkpoint
+from rresm_infer.tools.half_storage import CAST_PREFIX
 
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
+    """A random model shipped as the default is: a float16 checkpoint, exported with float16 storage; the PyTorch
+    model holds that checkpoint's weights, so parity measures the graph, not the rounding of the checkpoint."""
     torch.manual_seed(0)
     model = RRESM(get_config("rresm_small")).eval()
     folder = tmp_path_factory.mktemp("export")
     ckpt_path = folder / "model.pt"
-    ckpt = {"config": model.config.to_dict(), "state_dict": model.state_dict(), "step": 0, "training_data": "none"}
+    ckpt = half_precision({"config": model.config.to_dict(), "state_dict": model.state_dict(), "step": 0,
+                           "training_data": "none"})
+    model.load_state_dict(ckpt["state_dict"])
     torch.save(ckpt, ckpt_path)
     onnx_path = folder / "model.onnx"
     graph = export_model(model, onnx_path, checkpoint_metadata(ckpt_path, ckpt, "0.0.test"))
@@ -114,12 +120,13 @@ def test_confidence_definition_follows_the_refinement():
 def test_no_dead_weights(exported):
     model, path, _, _ = exported
     graph = onnx.load(str(path)).graph
-    weights = 4 * deployed_parameter_count(model)
+    weights = deployed_parameter_count(model)
     # The initializers are the deployed parameters and a few fixed buffers (Haar filters, rows of ones); the rest of
-    # the file is the graph itself, whose thousands of nodes (slice bounds, shapes) take about 2 %.
-    stored = sum(onnx.numpy_helper.to_array(t).nbytes for t in graph.initializer)
+    # the file is the graph itself, whose thousands of nodes (slice bounds, shapes) take about 2 %. The large
+    # initializers are stored as float16: 2 bytes a weight.
+    stored = sum(onnx.numpy_helper.to_array(t).size for t in graph.initializer)
     assert abs(stored / weights - 1) < 0.015
-    assert path.stat().st_size / weights - 1 < 0.03
+    assert path.stat().st_size / (2 * weights) - 1 < 0.06
     assert not any("head0" in i.name for i in graph.initializer)
 
 
@@ -206,8 +213,10 @@ def test_profile_names_every_part_of_the_exported_graph(exported):
     assert {"feature net", "cost volume", "3-D hourglass", "mca/mamba2", "regression", "convex upsampling", "hfdo",
             "photometric refinement", "edge snap"} <= parts
     assert sum(v["ms"] for v in p["by_part"].values()) == pytest.approx(p["kernel_ms"])
-    # Identity and Constant nodes never run: onnxruntime removes or folds them.
-    nodes = [n for n in onnx.load(str(path)).graph.node if n.op_type not in ("Identity", "Constant")]
+    # Identity and Constant nodes, and the Casts of the float16-stored weights, never run: onnxruntime removes or
+    # folds them.
+    nodes = [n for n in onnx.load(str(path)).graph.node
+             if n.op_type not in ("Identity", "Constant") and not n.name.startswith(CAST_PREFIX)]
     unscoped = unscoped_parts([n.name for n in nodes])
     assert [n.name for n in nodes if part_of(n.name, n.op_type, unscoped) == "other"] == []
 

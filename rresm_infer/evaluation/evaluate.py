@@ -829,7 +829,7 @@ def main(data: tuple[Path, ...], model: Path | None, max_disparity: float, limit
     if model is None:
         from ..session import default_model_path
 
-        model = default_model_path(provider)
+        model = default_model_path()
     sgbm_config = SGBMConfig()
     # Bad data fails here or in select_pairs, before the model loads. Several DATA folders: disparity sets only.
     sequences = find_sequences(data[0])[:limit] if len(data) == 1 and protocol != "keyframe" else []
