@@ -256,6 +256,10 @@ ESTIMATOR_OPTIONS = (
                  help="Where the network's disparities (99th percentile) fall below PX, run the pair again enlarged "
                       "(at most 1.5x) so that they reach it: slower, more exact on small disparities (70 was "
                       "measured, docs/accuracy.md).  [default: off]"),
+    click.option("--no-range-check", is_flag=True,
+                 help="Skip the smaller second pass that runs when the first looks partly beyond the network's "
+                      "disparity range (much of it unconfident, or near the range's top) and takes the pixels it "
+                      "finds beyond out of the valid ones."),
 )
 
 
@@ -267,7 +271,7 @@ def estimator_options(command):
 
 
 def build_estimator(calib, model, provider, alpha, preset, latency_ms, scale, no_align_rows, min_confidence,
-                    min_network_side, target_disparity, **more):
+                    min_network_side, target_disparity, no_range_check, **more):
     """The DepthEstimator the options ask for (``more``: the command's own estimator arguments)."""
     from .estimator import DEFAULT_MIN_CONFIDENCE, DepthEstimator
 
@@ -279,7 +283,8 @@ def build_estimator(calib, model, provider, alpha, preset, latency_ms, scale, no
         model=model, calibration=calib, providers=provider, alpha=alpha, preset=preset, latency_ms=latency_ms,
         scale=scale, align_rows=not no_align_rows,
         min_confidence=DEFAULT_MIN_CONFIDENCE if min_confidence is None else min_confidence,
-        min_network_side=min_network_side, target_disparity=target_disparity, **more)
+        min_network_side=min_network_side, target_disparity=target_disparity, range_check=not no_range_check,
+        **more)
 
 
 def quiet_sdk_log() -> None:

@@ -28,10 +28,12 @@ from .calibration import RectifiedCalibration, StereoCalibration, doffs_problem,
 from .cascade import DEFAULT_PRESET, LATENCY_LADDER, PRESETS, Preset, budget_size, check_preset, pyramid, refine_up
 from .depth import depth_and_valid, image_evidence, points_from_disparity, q_matrix, valid_disparity
 from .errors import CalibrationError, ImageError, InferenceError
+from .field_stop import find_field_stop
 from .formats import PNG_SCALE
 from .images import DEFAULT_MAX_PIXELS, check_color_order, check_max_pixels, convert_color_order, load_pair
 from .padding import (MAX_DISPARITY_ENLARGEMENT, MAX_UPSCALE, disparity_enlargement, network_size, pad_to_multiple,
                       padding_for, resize_disparity, resize_image, unpad)
+from .range_check import beyond_range, beyond_range_warning, probe_size, range_symptom
 from .rectification import MAX_CACHED_RECTIFIERS, StereoRectifier
 from .session import default_model_path, int_metadata, open_session
 
@@ -90,7 +92,8 @@ class StereoResult:
     focal_px: float | None  # depth = focal_px * baseline_mm / (disparity + doffs_px)
     baseline_mm: float | None
     providers: tuple[str, ...]
-    timings: Mapping[str, float]  # ms per stage: rectify, alignment and rows (when on), preprocess, inference, depth
+    timings: Mapping[str, float]  # ms per stage: rectify, field_stop, alignment and rows (when on), preprocess,
+    # inference, depth; range_check where it ran
     warnings: tuple[str, ...]
     color_order: str = "BGR"
     alignment: AlignmentCheck | None = None  # None when the estimator was built with alignment_check=False
@@ -101,6 +104,8 @@ class StereoResult:
     rows_realigned: bool = False  # whether rectified_right (what the network saw) was resampled by ``rows``
     preset: str | None = None  # the speed preset that chose network_size; None for an explicit scale
     levels: tuple[tuple[int, int], ...] = ()  # (width, height) of each refinement level above the network, if any
+    field_stop_fraction: float = 0.0  # share of the frame found to be the scope's field stop (never valid)
+    beyond_range_fraction: float | None = None  # share of the frame found beyond max_disparity; None: not checked
     _rectifier: StereoRectifier | None = field(default=None, repr=False)
 
     def depth_original(self) -> np.ndarray | None:
@@ -151,6 +156,7 @@ class DepthEstimator:
         min_confidence: ``valid`` also needs the network's confidence at least this (below).
         min_network_side: enlarge inputs whose shorter side is under this for the network (below).
         target_disparity: run pairs with small disparities again, enlarged (below).
+        range_check: look for disparities beyond the network's range when the first pass shows a symptom (below).
 
     Speed (one of ``preset``, ``scale`` and ``latency_ms``; none given: ``preset="balanced"``): the network's time
     grows with its pixels, so the presets run it on a smaller copy of the pair and bring its disparity up to the
@@ -212,6 +218,13 @@ class DepthEstimator:
     to 2.25 passes) for accuracy on pairs with small disparities (70 kept or improved every frame in
     docs/accuracy.md). ``result.network_size`` says which size ran, and an INFO log line says when a second pass
     did.
+
+    ``range_check`` (default on): where the first pass looks partly beyond the network's disparity range (much of
+    the content unconfident, or some near the range's top), a pass at a quarter of the network's size, with four
+    times the range, runs, and what it puts beyond the range is not valid, with a warning
+    (``range_check.py``); ``result.beyond_range_fraction`` says how much, None where it did not run. The
+    laparoscope's field stop (``field_stop.py``) is never valid; ``result.field_stop_fraction`` says how much of
+    the frame it took.
     """
 
     def __init__(
@@ -240,6 +253,7 @@ class DepthEstimator:
         target_disparity: float | None = None,
         preset: str | None = None,
         latency_ms: float | None = None,
+        range_check: bool = True,
     ) -> None:
         if min_network_side is not None and (isinstance(min_network_side, bool) or min_network_side < 0
                                              or not isinstance(min_network_side, (int, np.integer))):
@@ -254,6 +268,9 @@ class DepthEstimator:
             raise ValueError(f"target_disparity must be a positive, finite number of pixels or None, got "
                              f"{target_disparity!r}")
         self.target_disparity = None if target_disparity is None else float(target_disparity)
+        if not isinstance(range_check, (bool, np.bool_)):
+            raise ValueError(f"range_check must be True or False, got {range_check!r}")
+        self.range_check = bool(range_check)
         self.max_pixels = check_max_pixels(max_pixels)  # per view; see rresm_infer.images
         self.alignment_check = bool(alignment_check)
         if align_rows is None:  # what result.rows is after a pair with too few features: fit every pair
@@ -376,6 +393,10 @@ class DepthEstimator:
             rect, left_r, right_r = self._rectify(left_img, right_img)
         window = rect.valid_left() if rect is not None else None
         content = image_evidence(left_r) if window is None else window & image_evidence(left_r)
+        with _timed(timings, "field_stop"):
+            stop = find_field_stop(left_r, window)
+        if stop is not None:
+            content &= ~stop
         alignment: AlignmentCheck | None = None
         if self.alignment_check:
             with _timed(timings, "alignment"):
@@ -397,6 +418,11 @@ class DepthEstimator:
             valid = valid_disparity(disparity, max_disp, content)
             if confidence is not None:
                 valid &= confidence >= self.min_confidence
+        beyond_fraction = None
+        if self.range_check and confidence is not None and range_symptom(disparity, confidence, content, max_disp,
+                                                                         self.min_confidence):
+            beyond_fraction = self._beyond_range(left_r, right_r, net_size, max_disp, valid, warnings, timings)
+        with _timed(timings, "depth"):
             focal, baseline, doffs, Q = self._geometry(rect, w, h)
             depth = None
             if focal is not None:
@@ -423,8 +449,26 @@ class DepthEstimator:
             rows_realigned=realigned,
             preset=self.preset,
             levels=levels,
+            field_stop_fraction=0.0 if stop is None else float(stop.mean()),
+            beyond_range_fraction=beyond_fraction,
             _rectifier=rect,
         )
+
+    def _beyond_range(self, left: np.ndarray, right: np.ndarray, net_size: tuple[int, int], max_disp: float,
+                      valid: np.ndarray, warnings: list[str], timings: dict[str, float]) -> float | None:
+        """Runs the smaller probe pass (``range_check.py``), takes what it puts beyond ``max_disp`` (input px) out
+        of ``valid`` in place with a warning, and gives that share of the frame; None where no probe fits."""
+        size = probe_size(net_size)
+        if size is None:
+            return None
+        with _timed(timings, "range_check"):
+            probe = self._input_resolution(self._run_at(left, right, size, {}), (left.shape[1], left.shape[0]))
+            beyond = beyond_range(probe[0], probe[1], max_disp, self.min_confidence)  # type: ignore[arg-type]
+            valid &= ~beyond
+        message = beyond_range_warning(beyond, probe[0], max_disp)
+        if message is not None:
+            warnings.append(message)
+        return float(beyond.mean())
 
     def _realigned(self, left: np.ndarray, right: np.ndarray, content: np.ndarray, timings: dict[str, float],
                    fit: RowFit | None = None) -> tuple[RowFit | None, np.ndarray]:

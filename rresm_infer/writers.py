@@ -204,4 +204,7 @@ def summary(result: StereoResult) -> dict:
         "warnings": list(result.warnings),
         "alignment": None if result.alignment is None else result.alignment.as_dict(),
         "rows": None if result.rows is None else {**result.rows.as_dict(), "realigned": result.rows_realigned},
+        "field_stop_fraction": round(result.field_stop_fraction, 4),
+        "beyond_range_fraction": (None if result.beyond_range_fraction is None
+                                  else round(result.beyond_range_fraction, 6)),
     }

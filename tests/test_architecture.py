@@ -21,8 +21,8 @@ REPO = Path(__file__).resolve().parents[1]
 PACKAGE = REPO / "rresm_infer"
 
 RUNTIME_MODULES = {"__init__", "__main__", "alignment", "calibration", "cascade", "cli", "depth", "edge_snap", "errors",
-                   "estimator", "formats", "igtl", "images", "live", "openvino_session", "padding", "photometric",
-                   "rectification", "session", "stream", "writers"}
+                   "estimator", "field_stop", "formats", "igtl", "images", "live", "openvino_session", "padding",
+                   "photometric", "range_check", "rectification", "session", "stream", "writers"}
 
 # What each layer may not import. "onnx" is the package itself, not onnxruntime.
 FORBIDDEN = {
@@ -111,7 +111,7 @@ def violations(package: Path = PACKAGE) -> list[str]:
     return list(out.values())
 
 
-def test_the_runtime_is_the_twenty_one_sdk_modules():
+def test_the_runtime_is_the_twenty_three_sdk_modules():
     top = {p.stem for p in PACKAGE.glob("*.py")}
     assert top == RUNTIME_MODULES
     subpackages = {p.parent.name for p in PACKAGE.glob("*/__init__.py")}

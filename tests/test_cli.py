@@ -58,7 +58,7 @@ def test_single_pair_json(tmp_path, constant_model, calib_file):
     assert stats["median"] == pytest.approx(float(np.median(finite)))
     assert stats["min"] == pytest.approx(float(finite.min())) and stats["max"] == pytest.approx(float(finite.max()))
     assert stats["valid_fraction"] == pytest.approx(finite.size / depth.size)
-    assert set(pair["timings_ms"]) == {"rectify", "alignment", "rows", "preprocess", "inference", "depth"}
+    assert set(pair["timings_ms"]) == {"rectify", "field_stop", "alignment", "rows", "preprocess", "inference", "depth"}
     assert doc["providers"] == ["CPUExecutionProvider"]
     # A 64x48 noise pair: too small for the network and nothing to track (each case: tests/test_trust.py).
     small, unverified = pair["warnings"]

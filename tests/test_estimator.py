@@ -26,7 +26,7 @@ def test_rectified_input_depth_is_fb_over_d(constant_model):
     np.testing.assert_array_equal(r.valid[:, :10], False)
     np.testing.assert_array_equal(r.depth[:, 10:], np.float32(200.0))
     assert np.isnan(r.depth[:, :10]).all()
-    assert set(r.timings) == {"rectify", "alignment", "rows", "preprocess", "inference", "depth"}
+    assert set(r.timings) == {"rectify", "field_stop", "alignment", "rows", "preprocess", "inference", "depth"}
     assert r.providers == ("CPUExecutionProvider",)
     np.testing.assert_array_equal(r.depth_original(), r.depth, strict=False)
 

@@ -204,3 +204,31 @@ def test_scared_d1k1_raw_swap_cannot_be_told(shared_data, model_factory):
         assert a.other_order_abs_dy_px == pytest.approx(a.median_abs_dy_px, abs=0.05)
         assert a.fits_swapped is False and a.swapped is False and a.median_dx_px > 50
         assert not any("swapped" in w for w in result.warnings)
+
+
+def left_right_agreement(result, back: DepthEstimator) -> float:
+    """Share of the valid pixels whose disparity the pair run the other way round (the rectified views mirrored
+    and exchanged, which gives the right view's disparity) meets within 1 px at the matched pixel."""
+    mirrored = back.predict(np.ascontiguousarray(result.rectified_right[:, ::-1]),
+                            np.ascontiguousarray(result.rectified_left[:, ::-1]))
+    right_disparity = mirrored.disparity[:, ::-1]
+    ys, xs = np.nonzero(result.valid)
+    d = result.disparity[ys, xs]
+    xr = np.rint(xs - d).astype(int)
+    inside = (xr >= 0) & (xr < right_disparity.shape[1])
+    return float(np.mean(np.abs(d[inside] - right_disparity[ys[inside], xr[inside]]) <= 1.0))
+
+
+def test_scared_d1k1_raw_swap_is_as_consistent_to_the_network(shared_data):
+    """The network's own signals do not tell the swap either (docs/robustness.md has the numbers): swapped, the
+    pair is about as valid, as confident and as left-right consistent as in its true order."""
+    root = shared_data / D1K1
+    est = DepthEstimator(calibration=root / "endoscope_calibration_RECONSTRUCTED.yaml", preset="fast")
+    back = DepthEstimator(preset="fast", align_rows=False, alignment_check=False)
+    left, right = root / "raw" / "Left_Image.png", root / "raw" / "Right_Image.png"
+    good, bad = est.predict(left, right), est.predict(right, left)
+    assert np.nanmedian(good.depth) == pytest.approx(59, abs=2) and np.nanmedian(bad.depth) == pytest.approx(39, abs=2)
+    assert abs(good.valid.mean() - bad.valid.mean()) < 0.05  # measured 0.923 / 0.906
+    assert abs(good.confidence.mean() - bad.confidence.mean()) < 0.02  # 0.969 / 0.964
+    agree_good, agree_bad = left_right_agreement(good, back), left_right_agreement(bad, back)
+    assert agree_good > 0.8 and agree_bad > 0.8 and abs(agree_good - agree_bad) < 0.05  # 0.862 / 0.893
