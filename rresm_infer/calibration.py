@@ -1,5 +1,6 @@
 """Stereo calibration files: the SCARED ``endoscope_calibration.yaml``, the JSON the SCARED toolkit writes, and
-Middlebury's ``calib.txt`` of an already-rectified pair.
+Middlebury's ``calib.txt`` of an already-rectified pair. Other tools' formats (an OpenCV Q matrix alone, KITTI,
+Hamlyn) are read in :mod:`calibration_formats`; :func:`read_calibration` picks the reader.
 
 Conventions (OpenCV ``stereoCalibrate``): K1/D1 left intrinsics and distortion, K2/D2 right, and R, T map
 left-camera coordinates to right-camera coordinates. T is in millimetres.
@@ -14,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 from pathlib import Path
 from collections.abc import Sequence
 from typing import Any
@@ -33,7 +35,15 @@ _KEY_SPELLINGS: dict[str, tuple[str, ...]] = {
     "T": ("T",),
 }
 _SIZE_KEYS = ("image_width", "image_height", "width", "height", "image_size", "imageSize")
-_WANTED_KEYS = tuple(k for spellings in _KEY_SPELLINGS.values() for k in spellings) + _SIZE_KEYS
+# OpenCV's reprojection matrix of a rectified pair, alone in a file (the SCARED toolkit's per-frame JSON).
+Q_KEYS = ("Q", "reprojection-matrix", "reprojection_matrix")
+_WANTED_KEYS = tuple(k for spellings in _KEY_SPELLINGS.values() for k in spellings) + _SIZE_KEYS + Q_KEYS
+# Formats OpenCV's FileStorage reads, by suffix; JSON is parsed here. Any other file is a text format.
+_FILESTORAGE_SUFFIXES = (".yaml", ".yml", ".xml", ".gz")
+_UTF8_BOM = b"\xef\xbb\xbf"
+_MAX_TEXT_BYTES = 64 * 1024  # the real files are a few hundred bytes; a larger text file is none of them
+# JSON and YAML may carry a tool's extra entries (per-view poses of the calibration run) beside the ones read.
+_MAX_DOCUMENT_BYTES = 16 << 20
 # Plausible baseline |T| in mm. Below 0.5 mm no stereo endoscope exists (the narrowest, e.g. 3D neuro-endoscopes,
 # have ~1-2 mm; SCARED's da Vinci scope 4.1-4.4 mm): a value that short is almost always a calibration saved in
 # metres. Above 1000 mm is wider than any stereo camera a depth map in mm is made for (car rigs such as KITTI's are
@@ -94,13 +104,13 @@ class StereoCalibration:
 
     @classmethod
     def from_file(cls, path: str | Path) -> "StereoCalibration":
-        """Read an OpenCV FileStorage YAML/XML or a JSON calibration (FileStorage JSON or plain nested lists)."""
-        path = _existing_file(path)
-        if is_middlebury_file(path):
-            raise CalibrationError("a .txt calibration is Middlebury's calib.txt of a rectified pair, not one to "
-                                   "rectify with; read it with read_calibration()", path)
-        values = _read_json(path) if path.suffix.lower() == ".json" else _read_filestorage(path)
-        return _from_values(values, path)
+        """Read a calibration with distortion and pose: OpenCV FileStorage YAML/XML, JSON (FileStorage JSON or
+        plain nested lists) or Hamlyn's text files. A rectified pair's file is refused: see :func:`read_calibration`."""
+        calibration = read_calibration(path)
+        if not isinstance(calibration, StereoCalibration):
+            raise CalibrationError("is the calibration of an already-rectified pair, with nothing to rectify; read "
+                                   "it with read_calibration()", path)
+        return calibration
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,23 +144,48 @@ class RectifiedCalibration:
 
     @classmethod
     def from_file(cls, path: str | Path) -> "RectifiedCalibration":
-        """Read a Middlebury 2014 ``calib.txt`` (cam0, cam1, doffs, baseline in mm, width, height)."""
-        path = _existing_file(path)
-        values = _read_middlebury(path)
-        return _rectified_from_middlebury(values, path)
+        """Read a rectified pair's calibration: Middlebury 2014 ``calib.txt`` (cam0, cam1, doffs, baseline in mm,
+        width, height), an OpenCV Q matrix alone or KITTI's ``calib_cam_to_cam.txt``."""
+        calibration = read_calibration(path)
+        if not isinstance(calibration, RectifiedCalibration):
+            raise CalibrationError("is a calibration to rectify with (distortion and pose), not that of an "
+                                   "already-rectified pair; read it with read_calibration()", path)
+        return calibration
 
 
 def read_calibration(path: str | Path) -> "StereoCalibration | RectifiedCalibration":
-    """Any calibration file the SDK reads: a Middlebury calib.txt (a rectified pair) or a stereo calibration."""
+    """Any calibration the SDK reads: a stereo calibration to rectify with (SCARED yaml/JSON, OpenCV YAML/XML,
+    Hamlyn's files or their folder) or a rectified pair's (Middlebury calib.txt, an OpenCV Q matrix, KITTI)."""
+    from . import calibration_formats
+
+    path = Path(path)
+    if path.is_dir():
+        return calibration_formats.read_folder(path)
     path = _existing_file(path)
-    if is_middlebury_file(path):
-        return RectifiedCalibration.from_file(path)
-    return StereoCalibration.from_file(path)
+    suffix = path.suffix.lower()
+    if suffix != ".json" and suffix not in _FILESTORAGE_SUFFIXES:
+        return calibration_formats.read_text_calibration(path, read_text(path))
+    values = _read_json(path) if suffix == ".json" else _read_filestorage(path)
+    q_keys = [k for k in Q_KEYS if values.get(k) is not None]
+    if q_keys and not any(values.get(k) is not None for k in _KEY_SPELLINGS["K1"]):
+        if not isinstance(values[q_keys[0]], np.ndarray):
+            raise CalibrationError(f"{q_keys[0]} is not a matrix", path)
+        return calibration_formats.rectified_from_q(values[q_keys[0]], path, q_keys[0])
+    return _from_values(values, path)
 
 
-def is_middlebury_file(path: Path) -> bool:
-    """A .txt file (Middlebury's calib.txt): the formats OpenCV and JSON read are .yaml/.yml/.xml/.json."""
-    return path.suffix.lower() == ".txt"
+def read_text(path: Path, max_bytes: int = _MAX_TEXT_BYTES) -> str:
+    """A text calibration's content: UTF-8 (ASCII included), a byte-order mark some editors write accepted."""
+    if path.stat().st_size > max_bytes:
+        raise CalibrationError(f"is over {max_bytes // 1024} KB; no calibration file of its kind is that long", path)
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise CalibrationError(f"cannot read calibration ({e.strerror or e})", path) from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise CalibrationError(f"not a readable calibration: byte {e.start} is not text (UTF-8)", path) from None
 
 
 def doffs_problem(doffs_px: Any) -> str | None:
@@ -233,13 +268,18 @@ def _read_json(path: Path) -> dict[str, Any]:
     # Parsed directly rather than via FileStorage: the same code then reads OpenCV's {"type_id": "opencv-matrix"}
     # objects and hand-written nested lists, and errors carry json's line/column.
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"), object_pairs_hook=_unique_object, parse_int=_json_int)
+        doc = json.loads(read_text(path, _MAX_DOCUMENT_BYTES), object_pairs_hook=_unique_object, parse_int=_json_int)
     except _DuplicateKey as e:
         raise CalibrationError(f"key {e.args[0]!r} appears twice; which one is meant is ambiguous", path) from None
     except _HugeInteger as e:
         raise CalibrationError(f"integer {e.args[0]} is too large for a calibration value", path) from None
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:  # deep nesting: recursion
-        raise CalibrationError(f"not a readable JSON calibration ({type(e).__name__}: {e})", path) from None
+    except json.JSONDecodeError as e:
+        raise CalibrationError(f"not a readable JSON calibration ({e.msg} at line {e.lineno} column {e.colno})",
+                               path) from None
+    except RecursionError:
+        raise CalibrationError("not a readable JSON calibration (nested too deeply)", path) from None
+    except ValueError as e:  # a number json cannot hold
+        raise CalibrationError(f"not a readable JSON calibration ({e})", path) from None
     if not isinstance(doc, dict):
         raise CalibrationError("JSON calibration must be an object with keys K1 D1 K2 D2 R T", path)
     for key in _WANTED_KEYS:
@@ -276,9 +316,15 @@ def _json_value(value: Any, key: str, path: Path) -> Any:
 
 def _read_filestorage(path: Path) -> dict[str, Any]:
     try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        with open(path, "rb") as f:
+            bom = f.read(len(_UTF8_BOM)) == _UTF8_BOM
+        # OpenCV's parsers refuse a byte-order mark; the text after it is parsed from memory instead.
+        fs = (cv2.FileStorage(read_text(path, _MAX_DOCUMENT_BYTES), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY) if bom
+              else cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ))
+    except OSError as e:
+        raise CalibrationError(f"cannot read calibration ({e.strerror or e})", path) from None
     except (cv2.error, SystemError) as e:  # a parse error surfaces as SystemError from the constructor
-        raise CalibrationError(f"not a readable OpenCV calibration file ({_cv_reason(e)})", path) from None
+        raise CalibrationError(f"not a readable OpenCV YAML/XML calibration ({_parse_error(e)})", path) from None
     try:
         if not fs.isOpened():
             raise CalibrationError("not a readable OpenCV calibration file", path)
@@ -367,9 +413,22 @@ def _filestorage_real(node: cv2.FileNode) -> float:
     return value
 
 
+# OpenCV's parse errors end in "...in function '<file>(<line>): <what>'"; the rest (its source file and line, error
+# code, parser function) means nothing to whoever wrote the calibration.
+_CV_PARSE_ERROR = re.compile(r"\((\d+)\): ([^\n']+)'?\s*$")
+
+
+def _parse_error(e: BaseException) -> str:
+    """OpenCV's parse error as the line of the file and what is wrong there."""
+    found = _CV_PARSE_ERROR.search(str(e.__cause__ or e).strip())
+    if found is None:
+        return "OpenCV cannot parse it"
+    return f"line {found.group(1)}: {found.group(2).strip().rstrip('.')}"
+
+
 def _cv_reason(e: BaseException) -> str:
-    text = str(e.__cause__ or e).strip()
-    return text.splitlines()[-1].strip() if text else type(e).__name__
+    """Why an entry cannot be read: our own check's words, or OpenCV's without its source file and function."""
+    return _parse_error(e) if isinstance(e, (cv2.error, SystemError)) else str(e)
 
 
 def _from_values(values: dict[str, Any], path: Path) -> StereoCalibration:
@@ -409,7 +468,7 @@ def _image_size(values: dict[str, Any], K1: np.ndarray, path: Path) -> tuple[int
             # bool is an int in Python; a string would be read by float() too: neither is a size.
             if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (w, h)):
                 raise CalibrationError(f"{wk}/{hk} must be numbers, got {w!r} and {h!r}", path)
-            return _positive_size(float(w), float(h), path)
+            return positive_size(float(w), float(h), path)
     raw = values.get("image_size", values.get("imageSize"))
     if raw is None:
         return None
@@ -423,10 +482,10 @@ def _image_size(values: dict[str, Any], K1: np.ndarray, path: Path) -> tuple[int
     a, b = float(v[0]), float(v[1])
     as_wh = abs(cx - a / 2) + abs(cy - b / 2)
     as_hw = abs(cx - b / 2) + abs(cy - a / 2)
-    return _positive_size(a, b, path) if as_wh <= as_hw else _positive_size(b, a, path)
+    return positive_size(a, b, path) if as_wh <= as_hw else positive_size(b, a, path)
 
 
-def _positive_size(w: float, h: float, path: Path) -> tuple[int, int]:
+def positive_size(w: float, h: float, path: Path) -> tuple[int, int]:
     if not (math.isfinite(w) and math.isfinite(h)) or w < 1 or h < 1 or w != int(w) or h != int(h):
         raise CalibrationError(f"image size must be two positive integers, got {w} x {h}", path)
     if max(w, h) > _MAX_IMAGE_SIDE:
@@ -441,18 +500,10 @@ _MIDDLEBURY_KEYS = ("cam0", "cam1", "doffs", "baseline", "width", "height")
 # cx1 - cx0, to within that rounding.
 _MIDDLEBURY_TOL_PX = 0.01
 _MIDDLEBURY_PRINCIPAL_REACH = 10  # image sizes
-_MAX_MIDDLEBURY_BYTES = 64 * 1024  # the real files are ~200 bytes; a larger .txt is not one of them
 
 
-def _read_middlebury(path: Path) -> dict[str, tuple[str, int]]:
+def read_middlebury(text: str, path: Path) -> dict[str, tuple[str, int]]:
     """key -> (value text, line number) of a ``key=value`` file; a line of another form is refused."""
-    if path.stat().st_size > _MAX_MIDDLEBURY_BYTES:
-        raise CalibrationError(f"is over {_MAX_MIDDLEBURY_BYTES // 1024} KB; a Middlebury calib.txt is a few lines",
-                               path)
-    try:
-        text = path.read_text(encoding="ascii")
-    except (OSError, UnicodeDecodeError) as e:
-        raise CalibrationError(f"not a readable Middlebury calib.txt ({type(e).__name__})", path) from None
     values: dict[str, tuple[str, int]] = {}
     for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
@@ -507,11 +558,11 @@ def _middlebury_camera(values: dict[str, tuple[str, int]], key: str, path: Path)
     return K
 
 
-def _rectified_from_middlebury(values: dict[str, tuple[str, int]], path: Path) -> RectifiedCalibration:
+def rectified_from_middlebury(values: dict[str, tuple[str, int]], path: Path) -> RectifiedCalibration:
     K0, K1 = (_middlebury_camera(values, key, path) for key in ("cam0", "cam1"))
     doffs, baseline = (_middlebury_number(values, key, path) for key in ("doffs", "baseline"))
     width, height = (_middlebury_number(values, key, path) for key in ("width", "height"))
-    size = _positive_size(width, height, path)
+    size = positive_size(width, height, path)
     if abs(K0[0, 0] - K1[0, 0]) > _MIDDLEBURY_TOL_PX or abs(K0[1, 2] - K1[1, 2]) > _MIDDLEBURY_TOL_PX:
         raise CalibrationError(
             f"cam0 and cam1 differ in focal length ({K0[0, 0]:g}, {K1[0, 0]:g}) or cy ({K0[1, 2]:g}, "

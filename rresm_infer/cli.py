@@ -8,14 +8,16 @@ temporaries stay, one line says so and the exit status is 128 + the signal's num
 """
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
 import re
 import signal
+import stat
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -24,7 +26,7 @@ import numpy as np
 
 from .errors import ImageError, RRESMError
 from .stream import is_video
-from .formats import IMAGE_SUFFIXES, check_output_folder, run_when_writes_end
+from .formats import IMAGE_SUFFIXES, check_output_folder, file_kind, run_when_writes_end
 from .images import DEFAULT_MAX_PIXELS
 
 PROG = "rresm-infer"
@@ -33,6 +35,7 @@ EXIT_INTERNAL = 1
 PROVIDERS = ("auto", "cpu", "cuda", "tensorrt", "openvino", "openvino-bf16")
 
 Pair = tuple[str, "np.ndarray | Path", "np.ndarray | Path", str, str]  # stem, left, right, left name, right name
+Skipped = tuple[Path, str]  # a file a folder run leaves out, and why
 
 
 def absolute(path: str | Path) -> str:
@@ -136,8 +139,32 @@ def check_max_pixels_option(ctx: click.Context | None, param: click.Parameter | 
     return value
 
 
-def images_in(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+def images_in(folder: Path) -> tuple[list[Path], list[Skipped]]:
+    """A folder's files named as images, sorted: (those that are regular files, the others with why)."""
+    images: list[Path] = []
+    skipped: list[Skipped] = []
+    for path in sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
+        why = _not_a_file(path)
+        if why is None:
+            images.append(path)
+        else:
+            skipped.append((path, why))
+    return images, skipped
+
+
+def _not_a_file(path: Path) -> str | None:
+    """Why ``path`` is not a regular file (links followed), in words; None when it is one."""
+    try:
+        st = os.stat(path)
+    except OSError as e:
+        if not path.is_symlink():
+            return f"cannot be read ({e.strerror or e})"
+        if e.errno == errno.ELOOP:
+            return "a symbolic link that loops"
+        if e.errno == errno.ENOENT:
+            return f"a broken symbolic link (to {os.readlink(path)}, which does not exist)"
+        return f"a symbolic link that cannot be followed ({e.strerror or e})"
+    return None if stat.S_ISREG(st.st_mode) else f"{file_kind(st.st_mode)}, not an image file"
 
 
 # Words that tell the two views apart in otherwise equal file names: (left, right), matched case-insensitively as a
@@ -160,13 +187,15 @@ def _side_key(stem: str, side: int) -> str:
     return stem
 
 
-def pair_by_name(lefts: list[Path], rights: list[Path]) -> list[tuple[Path, Path]]:
+def pair_by_name(lefts: list[Path], rights: list[Path],
+                 may_lack_partner: Collection[Path] = ()) -> list[tuple[Path, Path]]:
     """Pair two folders' images by name, in the left folder's sorted order.
 
     Equal stems pair when both folders hold the same set of stems; otherwise stems pair once a left/right token
     (:data:`SIDE_TOKENS`) is taken out of each. Same-name pairing comes first because the token rule would misread
     folders that both hold ``x_0`` and ``x_1``. A file without a partner, or two files that would pair alike, is an
-    error naming the file: pairing by position would silently match the wrong views.
+    error naming the file, unless it is one of ``may_lack_partner`` (files skipped anyway): pairing by position
+    would silently match the wrong views.
     """
     same = {p.stem for p in lefts} == {p.stem for p in rights}
     keyed: list[dict[str, Path]] = []
@@ -181,40 +210,71 @@ def pair_by_name(lefts: list[Path], rights: list[Path]) -> list[tuple[Path, Path
     left_keys, right_keys = keyed
     unmatched = [(p, "right") for k, p in left_keys.items() if k not in right_keys]
     unmatched += [(p, "left") for k, p in right_keys.items() if k not in left_keys]
+    unmatched = [(p, other) for p, other in unmatched if p not in may_lack_partner]
     if unmatched:
         path, other = unmatched[0]
         more = f" ({len(unmatched) - 1} more unmatched)" if len(unmatched) > 1 else ""
         raise ImageError(f"no {other} image has a matching name{more}", path)
-    return [(path, right_keys[key]) for key, path in left_keys.items()]
+    return [(path, right_keys[key]) for key, path in left_keys.items() if key in right_keys]
 
 
-def collect_pairs(left: Path, right: Path | None, stacked: str | None) -> tuple[int | None, Iterator[Pair]]:
-    """(number of pairs if known, iterator of pairs) for the accepted input forms."""
-    from .stream import frame_count, iter_stereo_video
+def folder_pairs(left: Path, right: Path) -> tuple[list[tuple[Path, Path]], list[Skipped]]:
+    """Two folders' pairs by name (:func:`pair_by_name`), and the files left out with why: those that are no
+    regular file (a broken or looping link, a FIFO...) and their partners. Pairing counts them, so a file whose
+    partner is unreadable is named as such rather than as one without a partner."""
+    (lefts, left_skipped), (rights, right_skipped) = images_in(left), images_in(right)
+    if not lefts and not left_skipped:
+        raise ImageError("no images in folder", left)
+    stems = [p.stem for p in lefts] + [p.stem for p, _ in left_skipped]
+    if len(set(stems)) != len(stems):
+        raise ImageError("two left images share a stem; outputs would overwrite each other", left)
+    skipped = dict(left_skipped + right_skipped)
+    pairs = []
+    for l, r in pair_by_name(sorted(lefts + list(dict(left_skipped))), sorted(rights + list(dict(right_skipped))),
+                             may_lack_partner=skipped):
+        if l not in skipped and r not in skipped:
+            pairs.append((l, r))
+            continue
+        for path, side, partner in ((l, "right", r), (r, "left", l)):
+            skipped.setdefault(path, f"its {side} partner {partner} is skipped")
+    if not pairs:
+        path, why = next(iter(skipped.items()))
+        raise ImageError(f"no pair left to run: {len(skipped)} files skipped, the first {path}: {why}", left)
+    return pairs, sorted(skipped.items())
+
+
+def _input_kind(path: Path) -> str:
+    return "a folder" if path.is_dir() else "a video" if is_video(path) else "an image"
+
+
+def collect_pairs(left: Path, right: Path | None,
+                  stacked: str | None) -> tuple[int | None, Iterator[Pair], list[Skipped]]:
+    """(number of pairs if known, iterator of pairs, files a folder run leaves out) for the accepted input forms."""
+    from .stream import check_video, frame_count, iter_stereo_video
 
     if stacked is not None:
         if right is not None:
             raise click.UsageError("with --stacked give one video (LEFT) and no RIGHT")
-        return frame_count(left), _video_pairs(iter_stereo_video(left, stacked=stacked), left)
+        if not is_video(left):
+            raise ImageError(f"is {_input_kind(left)}, not a video: --stacked splits each frame of one video "
+                             "into its two views", left)
+        check_video(left)  # before the progress bar: a video that cannot be read is one error line
+        return frame_count(left), _video_pairs(iter_stereo_video(left, stacked=stacked), left), []
     if right is None:
         raise click.UsageError("missing argument RIGHT (or use --stacked vertical|horizontal with one video)")
-    if left.is_dir() != right.is_dir():
-        folder, other = (left, right) if left.is_dir() else (right, left)
-        raise ImageError(f"is a folder but {other} is not; give two image files, two folders or two videos", folder)
+    if _input_kind(left) != _input_kind(right):
+        raise ImageError(f"is {_input_kind(left)} but {right} is {_input_kind(right)}; give two images, two "
+                         "folders or two videos", left)
     if left.is_dir():
-        lefts, rights = images_in(left), images_in(right)
-        if not lefts:
-            raise ImageError("no images in folder", left)
-        stems = [p.stem for p in lefts]
-        if len(set(stems)) != len(stems):
-            raise ImageError("two left images share a stem; outputs would overwrite each other", left)
-        pairs = pair_by_name(lefts, rights)
-        return len(pairs), iter((l.stem, l, r, absolute(l), absolute(r)) for l, r in pairs)
-    if is_video(left) and is_video(right):
+        pairs, skipped = folder_pairs(left, right)
+        return len(pairs), iter((l.stem, l, r, absolute(l), absolute(r)) for l, r in pairs), skipped
+    if is_video(left):
+        check_video(left)
+        check_video(right)
         counts = [frame_count(left), frame_count(right)]
         total = None if None in counts else min(counts)  # type: ignore[type-var]
-        return total, _video_pairs(iter_stereo_video(left, right), left)
-    return 1, iter([(left.stem, left, right, absolute(left), absolute(right))])
+        return total, _video_pairs(iter_stereo_video(left, right), left), []
+    return 1, iter([(left.stem, left, right, absolute(left), absolute(right))]), []
 
 
 def _video_pairs(frames, video: Path) -> Iterator[Pair]:
@@ -225,8 +285,9 @@ def _video_pairs(frames, video: Path) -> Iterator[Pair]:
 
 # The estimator's options, the same on every command that builds one (rresm-infer, rresm-stream).
 ESTIMATOR_OPTIONS = (
-    click.option("--calib", type=click.Path(path_type=Path), help="Stereo calibration (SCARED yaml or JSON), or "
-                 "Middlebury's calib.txt of a rectified pair. Without it the inputs must already be rectified."),
+    click.option("--calib", type=click.Path(path_type=Path), help="Stereo calibration (SCARED/OpenCV yaml, xml or "
+                 "JSON, Hamlyn's calib.*.txt or their folder), or a rectified pair's (Middlebury calib.txt, an OpenCV "
+                 "Q matrix, KITTI calib_cam_to_cam.txt). Without it the inputs must already be rectified."),
     click.option("--model", type=click.Path(path_type=Path), help="ONNX model (default: the installed one)."),
     click.option("--provider", type=click.Choice(PROVIDERS), default="auto", show_default=True,
                  help="Where the network runs: auto (CUDA if onnxruntime-gpu sees a GPU, else CPU), cpu, cuda, "
@@ -335,7 +396,9 @@ def main(left, right, output, focal_px, baseline_mm, doffs_px, as_json, save_rec
         raise click.UsageError("--doffs-px needs --focal-px and --baseline-mm")
     if estimator["calib"] is not None and focal_px is not None:
         raise click.UsageError("--focal-px/--baseline-mm are for rectified inputs; they conflict with --calib")
-    total, pairs = collect_pairs(left, right, stacked)
+    total, pairs, skipped = collect_pairs(left, right, stacked)
+    for path, why in skipped:  # on stderr even with --json: a log shows what a run left out
+        click.echo(f"{PROG}: warning: skipped {path}: {why}", err=True)
     estimator = build_estimator(**estimator, focal_px=focal_px, baseline_mm=baseline_mm, doffs_px=doffs_px,
                                 alignment_check=not no_alignment_check, max_pixels=max_pixels)
     report = []
@@ -363,6 +426,9 @@ def main(left, right, output, focal_px, baseline_mm, doffs_px, as_json, save_rec
             "model": absolute(estimator.model_path),
             "providers": list(estimator.providers),
             "pairs": report,
+            # The folder resolved, not the link itself: a looping link has nothing to resolve to.
+            "skipped": [{"path": str(Path(absolute(path.parent)) / path.name), "reason": why}
+                        for path, why in skipped],
         }
         click.echo(json.dumps(doc, indent=2, allow_nan=False))
 

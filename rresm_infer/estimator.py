@@ -137,7 +137,7 @@ class DepthEstimator:
 
     Args:
         model: ONNX file; None: the shipped model (checked against its card's sha256 and size).
-        calibration: a calibration file (SCARED yaml, JSON, Middlebury calib.txt), a ``StereoCalibration`` or a
+        calibration: a calibration file (any :func:`read_calibration` reads), a ``StereoCalibration`` or a
             ``RectifiedCalibration``; None: the inputs are rectified already.
         providers: "auto", "cpu", "cuda", "tensorrt", "openvino", "openvino-bf16", or onnxruntime provider names.
         alpha: ``cv2.stereoRectify``'s alpha: -1 OpenCV's default scaling, 0 crop, 1 keep every pixel.

@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import os
+import re
 import stat
 import sys
 import tempfile
@@ -121,6 +122,19 @@ def c_stderr_captured() -> Iterator[list[str]]:
                     said.append(sink.read(_CAPTURE_LIMIT).decode("utf-8", "replace"))
         finally:
             os.close(saved)
+
+
+# FFmpeg starts its lines with the component and its address ("[mov,mp4,m4a,3gp,3g2,mj2 @ 0x55af3c1fe900] "),
+# OpenCV's logger with its level and source location ("[ WARN:0@0.010] global cap.cpp:480 open "): neither
+# tells a user anything.
+_LIBRARY_PREFIX = re.compile(r"^(\[[^\]]* @ 0x[0-9a-fA-F]+\]|\[ ?[A-Z]+:[^\]]*\] global \S+ \w+)\s*")
+
+
+def library_said(said: str) -> str:
+    """A C library's error line (``libpng error: ...`` before warnings) out of what it printed, one line, or ""."""
+    lines = [_LIBRARY_PREFIX.sub("", " ".join(line.split())) for line in said.splitlines() if line.strip()]
+    errors = [line for line in lines if "error" in line.lower()]
+    return (errors or lines or [""])[0][:200]
 
 
 def _new_file_mode() -> int:
@@ -309,8 +323,10 @@ def write_all_or_nothing(files: Mapping[str | Path, bytes]) -> list[Path]:
 def check_output_folder(folder: str | Path) -> Path:
     """``folder`` as a Path, once it is (or can be created as) a writable directory; else an OutputError naming it.
 
-    Checked before any inference, so a bad ``-o`` costs no run; nothing is created here. An empty name is
-    refused: Path("") is the current directory, which nobody means by it.
+    Checked before any inference, so a bad ``-o`` costs no run. Permission bits do not tell everything (root may
+    write anywhere by them, yet not in /proc; a read-only mount), so a file is made there and removed, with the
+    folders made for it: nothing is left. An empty name is refused: Path("") is the current directory, which
+    nobody means by it.
     """
     if not str(folder).strip():
         raise OutputError("the output folder name is empty; give a folder such as rresm_out")
@@ -329,7 +345,28 @@ def check_output_folder(folder: str | Path) -> Path:
     if not os.access(existing, os.W_OK | os.X_OK):
         what = "output folder is not writable" if existing == path else f"cannot create output folder in {existing}"
         raise OutputError(f"{what} (permission denied)", path)
+    _probe_writable(path, existing)
     return path
+
+
+def _probe_writable(path: Path, existing: Path) -> None:
+    """Create ``path`` (below ``existing``, which is there) and a file in it, then remove both."""
+    made = [p for p in [path, *path.parents] if p not in (existing, *existing.parents)][::-1]
+    try:
+        for folder in made:
+            os.mkdir(folder)
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".rresm-probe.")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        what = "output folder is not writable" if not made else "cannot create output folder"
+        raise OutputError(f"{what} ({e.strerror or e})", path) from None
+    finally:
+        for folder in reversed(made):
+            try:
+                os.rmdir(folder)
+            except OSError:
+                pass  # never made (the mkdir failed) or no longer empty
 
 
 def encode_uint16_png(values: np.ndarray, scale: float = PNG_SCALE) -> bytes:

@@ -9,6 +9,7 @@ latency.
 """
 from __future__ import annotations
 
+import logging
 import statistics
 import threading
 import time
@@ -25,6 +26,7 @@ from .errors import ImageError
 from .estimator import DepthEstimator, StereoResult
 from .stream import frame_rate, is_video, iter_stereo_video, split_stacked
 
+log = logging.getLogger(__name__)
 # How many recent latencies the statistics keep: enough for a stable median, a fixed amount of memory.
 LATENCY_WINDOW = 256
 
@@ -129,12 +131,12 @@ def _camera_frames(left: int, right: int | None, stacked: str | None) -> Iterato
 
 
 def _folder_frames(left: Path, right: Path) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
-    from .cli import images_in, pair_by_name
+    from .cli import folder_pairs
     from .images import load_image
 
-    pairs = pair_by_name(images_in(left), images_in(right))
-    if not pairs:
-        raise ImageError("no image pairs in folder", left)
+    pairs, skipped = folder_pairs(left, right)
+    for path, why in skipped:
+        log.warning("skipped %s: %s", path, why)
     for index, (l, r) in enumerate(pairs):
         yield index, load_image(l), load_image(r)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import re
 from collections.abc import Sequence
 from importlib.resources import files
 from pathlib import Path
@@ -17,15 +18,20 @@ from types import MappingProxyType
 from typing import Mapping, NamedTuple
 
 import numpy as np
-import onnxruntime as ort
 
 from .errors import InferenceError, ModelError, ProviderError
-from .formats import require_regular_file
+from .formats import c_stderr_captured, library_said, require_regular_file
 
 log = logging.getLogger(__name__)
-# onnxruntime prints its own coloured warnings and errors on stderr unasked; every failure reaches the caller as one
-# of our errors instead (3 = errors only for the sessions' options, and the default logger used before them).
-_ORT_LOG_SEVERITY = 3
+# onnxruntime prints its own coloured warnings and errors on stderr unasked, even on import (its telemetry's "Failed
+# to persist telemetry device ID" where the home folder is not writable); every failure reaches the caller as one of
+# our errors instead (4 = fatal only, for the sessions' options and the default logger: an error it logs is also
+# raised, and said by that).
+with c_stderr_captured() as _said_on_import:
+    import onnxruntime as ort
+if library_said("".join(_said_on_import)):
+    log.debug("onnxruntime on import: %s", library_said("".join(_said_on_import)))
+_ORT_LOG_SEVERITY = 4
 ort.set_default_logger_severity(_ORT_LOG_SEVERITY)
 
 INPUT_NAMES = ("left", "right")
@@ -284,7 +290,7 @@ class StereoSession(NetworkSession):
             else:
                 maps = self._session.run(self._outputs, {"left": left, "right": right})
         except Exception as e:
-            raise InferenceError(f"onnxruntime run failed ({_first_line(e)})", self.path) from None
+            raise InferenceError(_run_failure(e), self.path) from None
         return checked_output(maps, left.shape, self.path)
 
     def _run_with_iobinding(self, left: np.ndarray, right: np.ndarray) -> list[np.ndarray]:
@@ -413,6 +419,19 @@ def _check_arg(arg: ort.NodeArg, channels: int, path: Path) -> None:
         raise ModelError(f"{arg.name} must have rank 4 [N, C, H, W], got shape {shape}", path)
     if isinstance(shape[1], int) and shape[1] != channels:
         raise ModelError(f"{arg.name} must have {channels} channel(s), got {shape[1]}", path)
+
+
+# onnxruntime's allocation failure names its own source file and function before the size it could not get.
+_ALLOCATION_FAILURE = re.compile(r"Failed to allocate memory for requested buffer of size (\d+)")
+
+
+def _run_failure(e: BaseException) -> str:
+    """Why a run failed, in words: out of memory said as such, anything else as onnxruntime's first line."""
+    found = _ALLOCATION_FAILURE.search(str(e))
+    if found is None:
+        return f"onnxruntime run failed ({_first_line(e)})"
+    return (f"out of memory: the network could not allocate {int(found.group(1)) / 2**30:.2f} GiB more; use a "
+            "smaller image or a faster preset")
 
 
 def _first_line(e: BaseException) -> str:

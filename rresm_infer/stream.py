@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from .errors import ImageError
-from .formats import require_regular_file
+from .formats import c_stderr_captured, library_said, require_regular_file
 
 STACKINGS = ("vertical", "horizontal")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".wmv")
@@ -22,25 +22,41 @@ def is_video(path: str | Path) -> bool:
     return Path(path).suffix.lower() in VIDEO_SUFFIXES
 
 
+def _capture(path: Path) -> tuple[cv2.VideoCapture, str]:
+    """The opened (or not) capture and what FFmpeg and OpenCV printed meanwhile ("moov atom not found"): one
+    line of ours says why a video cannot be read, not theirs before it."""
+    with c_stderr_captured() as said:
+        cap = cv2.VideoCapture(str(path))
+    return cap, library_said("".join(said))
+
+
 @contextmanager
 def _open(path: Path) -> Iterator[cv2.VideoCapture]:
-    require_regular_file(path, ImageError, "video")  # a FIFO or /dev/zero named v.mp4: said so, never opened
-    cap = cv2.VideoCapture(str(path))
+    st = require_regular_file(path, ImageError, "video")  # a FIFO or /dev/zero named v.mp4: said so, never opened
+    if st.st_size == 0:
+        raise ImageError("video file is empty", path)
+    cap, said = _capture(path)
     try:
         if not cap.isOpened():
-            raise ImageError("not a readable video", path)
+            raise ImageError(f"not a readable video{f' (the decoder said: {said})' if said else ''}", path)
         yield cap
     finally:
         cap.release()
+
+
+def check_video(path: str | Path) -> None:
+    """An ImageError naming ``path`` unless it is a video OpenCV can open."""
+    with _open(Path(path)):
+        pass
 
 
 def _container_says(path: str | Path, prop: int) -> float:
     """A property the video's container states (0 where it states none, or the file is no regular file, which
     reading it then reports)."""
     path = Path(path)
-    if not path.is_file():
+    if not path.is_file() or path.stat().st_size == 0:
         return 0.0
-    cap = cv2.VideoCapture(str(path))
+    cap, _ = _capture(path)  # a file that cannot be read is reported when it is read
     try:
         return float(cap.get(prop)) if cap.isOpened() else 0.0
     finally:

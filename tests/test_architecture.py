@@ -20,9 +20,10 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = REPO / "rresm_infer"
 
-RUNTIME_MODULES = {"__init__", "__main__", "alignment", "calibration", "cascade", "cli", "depth", "edge_snap", "errors",
-                   "estimator", "field_stop", "formats", "igtl", "images", "live", "openvino_session", "padding",
-                   "photometric", "range_check", "rectification", "session", "stream", "writers"}
+RUNTIME_MODULES = {"__init__", "__main__", "alignment", "calibration", "calibration_formats", "cascade", "cli", "depth",
+                   "edge_snap", "errors", "estimator", "field_stop", "formats", "igtl", "images", "live",
+                   "openvino_session", "padding", "photometric", "range_check", "rectification", "session", "stream",
+                   "writers"}
 
 # What each layer may not import. "onnx" is the package itself, not onnxruntime.
 FORBIDDEN = {
@@ -111,7 +112,7 @@ def violations(package: Path = PACKAGE) -> list[str]:
     return list(out.values())
 
 
-def test_the_runtime_is_the_twenty_three_sdk_modules():
+def test_the_runtime_is_the_listed_sdk_modules():
     top = {p.stem for p in PACKAGE.glob("*.py")}
     assert top == RUNTIME_MODULES
     subpackages = {p.parent.name for p in PACKAGE.glob("*/__init__.py")}

@@ -54,7 +54,7 @@ def test_written_calib_txt_reads_as_a_rectified_pair(calib_txt):
     assert isinstance(c, RectifiedCalibration)
     assert (c.focal_px, c.baseline_mm, c.doffs_px, c.cx, c.cy) == (F, B, DOFFS, CX0, CY)
     assert c.image_size == (W, H) and c.source == str(calib_txt)
-    with pytest.raises(CalibrationError, match="Middlebury.s calib.txt of a rectified pair.*read_calibration"):
+    with pytest.raises(CalibrationError, match="already-rectified pair.*read_calibration"):
         StereoCalibration.from_file(calib_txt)
 
 
@@ -162,7 +162,7 @@ MALFORMED = [
     (CALIB.replace("height=64", "height=64.5"), "image size must be two positive integers"),
     (CALIB.replace("baseline=150.0", "baseline=0.15"), "baseline 0.15 mm is outside the plausible range"),
     ("", "calibration file is empty"),
-    ("\xff\xfe binary", "not a readable Middlebury calib.txt"),
+    ("\xff\xfe binary", "not a readable calibration: byte 0 is not text"),
 ]
 
 
