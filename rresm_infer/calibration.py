@@ -319,8 +319,10 @@ def _read_filestorage(path: Path) -> dict[str, Any]:
         with open(path, "rb") as f:
             bom = f.read(len(_UTF8_BOM)) == _UTF8_BOM
         # OpenCV's parsers refuse a byte-order mark; the text after it is parsed from memory instead.
-        fs = (cv2.FileStorage(read_text(path, _MAX_DOCUMENT_BYTES), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY) if bom
-              else cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ))
+        if bom:
+            fs = cv2.FileStorage(read_text(path, _MAX_DOCUMENT_BYTES), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
+        else:
+            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except OSError as e:
         raise CalibrationError(f"cannot read calibration ({e.strerror or e})", path) from None
     except (cv2.error, SystemError) as e:  # a parse error surfaces as SystemError from the constructor

@@ -13,7 +13,6 @@
 """
 from __future__ import annotations
 
-import math
 import re
 from pathlib import Path
 
@@ -44,8 +43,8 @@ def read_text_calibration(path: Path, text: str) -> StereoCalibration | Rectifie
     hamlyn = _HAMLYN.match(path.name)
     if hamlyn is not None:
         return read_hamlyn(path.parent, hamlyn.group("prefix"))
-    lines = [line for line in text.splitlines() if line.strip()]
-    if any(_KITTI_KEY.match(line) and _KITTI_KEY.match(line).group(1) in ("P_rect_02", "P2") for line in lines):
+    keys = {m.group(1) for m in map(_KITTI_KEY.match, text.splitlines()) if m is not None}
+    if keys & {left for left, _, _ in _KITTI_PAIRS}:
         return read_kitti(text, path)
     if "=" in text:
         return rectified_from_middlebury(read_middlebury(text, path), path)
@@ -158,12 +157,12 @@ def read_hamlyn(folder: Path, prefix: str) -> StereoCalibration:
         raise CalibrationError(f"a Hamlyn calibration is five files; {', '.join(missing)} missing beside it",
                                paths[0] if paths[0].is_file() else folder)
     arrays = []
-    for p, count in zip(paths, (9, 9, None, None, 16)):
+    for p, side in zip(paths, (3, 3, None, None, 4)):
         numbers = _numbers(read_text(p))
-        if numbers is None or (count is not None and numbers.size != count):
-            raise CalibrationError(f"must hold {count or 'the distortion'} numbers"
-                                   + (f" ({round(math.sqrt(count))} rows of {round(math.sqrt(count))})"
-                                      if count else ""), p)
+        if numbers is None:
+            raise CalibrationError("holds something other than numbers", p)
+        if side is not None and numbers.size != side * side:
+            raise CalibrationError(f"holds {numbers.size} numbers; it is a {side} x {side} matrix", p)
         arrays.append(numbers)
     K1, K2, D1, D2, pose = arrays
     pose = pose.reshape(4, 4)

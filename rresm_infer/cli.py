@@ -262,6 +262,9 @@ def collect_pairs(left: Path, right: Path | None,
         return frame_count(left), _video_pairs(iter_stereo_video(left, stacked=stacked), left), []
     if right is None:
         raise click.UsageError("missing argument RIGHT (or use --stacked vertical|horizontal with one video)")
+    missing = [p for p in (left, right) if not os.path.lexists(p)]
+    if missing:
+        raise ImageError("not found (no such file or folder)", missing[0])
     if _input_kind(left) != _input_kind(right):
         raise ImageError(f"is {_input_kind(left)} but {right} is {_input_kind(right)}; give two images, two "
                          "folders or two videos", left)

@@ -18,8 +18,8 @@ the header's width x height (PNG IHDR, JPEG SOF, TIFF IFD0, BMP) is within ``max
 needs about 1 KB of memory per pixel (840 bytes measured at 512x640), so that is ~9 GB; pass ``max_pixels`` (or
 ``rresm-infer --max-pixels``) to go beyond it. A JPEG's or PNG's EXIF orientation (APP1 Exif segment, eXIf
 chunk) turns it upright as ``cv2.imread`` does, which ``cv2.imdecode(..., IMREAD_UNCHANGED)`` (keeping 16 bits and
-alpha) does not: a file and ``cv2.imread`` of it give the same pair. Decoders' own messages (libpng, libjpeg write to stderr) are
-captured and folded into the one-line ImageError.
+alpha) does not: a file and ``cv2.imread`` of it give the same pair. Decoders' own messages (libpng, libjpeg write
+to stderr) are captured and folded into the one-line ImageError.
 """
 from __future__ import annotations
 

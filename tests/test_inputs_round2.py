@@ -224,6 +224,32 @@ def test_folder_run_names_every_skipped_file(tmp_path, model):
     assert [Path(p["left"]).name for p in doc["pairs"]] == ["a.png", "b.png"]
 
 
+def test_live_folder_source_logs_every_skipped_file(tmp_path, caplog):
+    from rresm_infer.live import source_frames
+
+    L, R = tmp_path / "L", tmp_path / "R"
+    L.mkdir()
+    R.mkdir()
+    cv2.imwrite(str(L / "a.png"), texture(0))
+    cv2.imwrite(str(R / "a.png"), texture(1))
+    (L / "b.png").symlink_to("gone.png")
+    cv2.imwrite(str(R / "b.png"), texture(2))
+    with caplog.at_level("WARNING", logger="rresm_infer"):
+        frames = list(source_frames(L, R)[0])
+    assert len(frames) == 1 and np.array_equal(frames[0][1], texture(0))
+    assert [r.getMessage() for r in caplog.records] == [
+        f"skipped {L / 'b.png'}: a broken symbolic link (to gone.png, which does not exist)",
+        f"skipped {R / 'b.png'}: its left partner {L / 'b.png'} is skipped",
+    ]
+
+
+def test_a_missing_right_folder_is_not_found(tmp_path, model):
+    L = tmp_path / "L"
+    L.mkdir()
+    cv2.imwrite(str(L / "a.png"), texture(0))
+    one_line_error(cli(L, tmp_path / "R", "--model", model, "-o", tmp_path / "out"), tmp_path / "R", "not found")
+
+
 # --- item 11: the output folder probed, a BOM read, inputs of different kinds refused
 
 
@@ -343,6 +369,15 @@ def test_kitti_calib_cam_to_cam_is_read_in_mm(tmp_path):
     assert isinstance(c, RectifiedCalibration)
     assert c.focal_px == 721.5377 and c.doffs_px == 0.0 and c.image_size == (1242, 375)
     assert c.baseline_mm == pytest.approx((44.85728 + 339.5242) / 721.5377 * 1000, rel=1e-12)  # 532.7 mm
+
+
+def test_kitti_odometry_p2_p3_are_read(tmp_path):
+    path = tmp_path / "calib.txt"
+    path.write_text("P0: 718.856 0 607.1928 0 0 718.856 185.2157 0 0 0 1 0\n"
+                    "P2: 718.856 0 607.1928 45.38225 0 718.856 185.2157 -0.1130887 0 0 1 0.003779761\n"
+                    "P3: 718.856 0 607.1928 -337.2877 0 718.856 185.2157 2.369057 0 0 1 0.004915215\n")
+    c = read_calibration(path)
+    assert c.focal_px == 718.856 and c.baseline_mm == pytest.approx((45.38225 + 337.2877) / 718.856 * 1000)
 
 
 def test_calibration_parse_errors_carry_no_parser_internals(tmp_path):
