@@ -333,7 +333,12 @@ def _read_filestorage(path: Path) -> dict[str, Any]:
         root = fs.root()
         if not root.isMap():
             raise CalibrationError("not an OpenCV calibration file (no top-level map of keys)", path)
-        _refuse_duplicates(root.keys(), path)
+        try:
+            keys = root.keys()
+        except UnicodeDecodeError:  # OpenCV hands the names over as they are written
+            raise CalibrationError("not a readable OpenCV YAML/XML calibration (a key is not UTF-8 text)",
+                                   path) from None
+        _refuse_duplicates(keys, path)
         out: dict[str, Any] = {}
         # Only the entries we use are read: a tool's extra entries (per-view poses, P1/P2...) can neither break nor
         # slow down loading.
@@ -430,6 +435,8 @@ def _parse_error(e: BaseException) -> str:
 
 def _cv_reason(e: BaseException) -> str:
     """Why an entry cannot be read: our own check's words, or OpenCV's without its source file and function."""
+    if isinstance(e, UnicodeDecodeError):
+        return "not UTF-8 text"
     return _parse_error(e) if isinstance(e, (cv2.error, SystemError)) else str(e)
 
 

@@ -389,6 +389,26 @@ def test_calibration_parse_errors_carry_no_parser_internals(tmp_path):
     assert message == f"{bad}: not a readable OpenCV YAML/XML calibration (line 3: Missing , between the elements)"
 
 
+HOSTILE_CALIBRATIONS = [
+    b"%YAML:1.0\n---\nK1: [ 1, 2\n", b"%YAML:1.0\n---\nK\xd61: [1, 2]\n", b"%YAML:1.0\n---\nT: \"\xd6\"\n",
+    b"<?xml version='1.0'?>\n<opencv_storage>\n<K1 type_id=\n", b"{\"K1\": [1, 2,", b"\x89PNG\r\n\x1a\n\x00binary",
+    b"P_rect_02: 1 2 3\n", b"Q: !!opencv-matrix\n", b"1 2 3\n4 5 6\n", b"\xef\xbb\xbf%YAML:1.0\n---\nQ: [1, 2]\n",
+]
+
+
+@pytest.mark.parametrize("suffix", [".yaml", ".xml", ".json", ".txt", ".dat"])
+@pytest.mark.parametrize("content", HOSTILE_CALIBRATIONS)
+def test_no_parser_internals_reach_a_calibration_message(tmp_path, suffix, content):
+    path = tmp_path / f"calib{suffix}"
+    path.write_bytes(content)
+    with pytest.raises(CalibrationError) as e:
+        read_calibration(path)
+    message = str(e.value)
+    assert message.startswith(f"{path}: ") and "\n" not in message
+    for internal in (".cpp", "OpenCV(", "in function", "codec", "Error:", "(-2"):
+        assert internal not in message, message
+
+
 # --- item 12 on the shared folders' own files
 
 
