@@ -351,22 +351,27 @@ def check_output_folder(folder: str | Path) -> Path:
 
 def _probe_writable(path: Path, existing: Path) -> None:
     """Create ``path`` (below ``existing``, which is there) and a file in it, then remove both."""
-    made = [p for p in [path, *path.parents] if p not in (existing, *existing.parents)][::-1]
+    missing = [p for p in [path, *path.parents] if p not in (existing, *existing.parents)][::-1]
+    made: list[Path] = []
     try:
-        for folder in made:
-            os.mkdir(folder)
+        for folder in missing:
+            try:
+                os.mkdir(folder)
+            except FileExistsError:  # another run made it meanwhile: it is not ours to remove
+                continue
+            made.append(folder)
         fd, probe = tempfile.mkstemp(dir=path, prefix=".rresm-probe.")
         os.close(fd)
         os.unlink(probe)
     except OSError as e:
-        what = "output folder is not writable" if not made else "cannot create output folder"
+        what = "output folder is not writable" if not missing else "cannot create output folder"
         raise OutputError(f"{what} ({e.strerror or e})", path) from None
     finally:
         for folder in reversed(made):
             try:
                 os.rmdir(folder)
             except OSError:
-                pass  # never made (the mkdir failed) or no longer empty
+                pass  # no longer empty: another run writes there now
 
 
 def encode_uint16_png(values: np.ndarray, scale: float = PNG_SCALE) -> bytes:
