@@ -379,11 +379,14 @@ def quiet_sdk_log() -> None:
               help="Skip the check that the rectified rows line up (it warns when the calibration does not fit).")
 @click.option("--stacked", type=click.Choice(["vertical", "horizontal"]),
               help="LEFT is one video with both views per frame (vertical: left on top, as SCARED rgb.mp4).")
+@click.option("--depth-scale", type=click.FloatRange(0, min_open=True), default=256.0, show_default=True,
+              help="The uint16 depth PNG holds round(mm x this), up to 65535 / this mm (deeper: 0): 16 for scenes "
+                   "up to 4 m. Recorded in the PNG's tEXt chunk 'scale' and in --json.")
 @click.option("--max-pixels", type=int, default=DEFAULT_MAX_PIXELS, show_default=True,
               callback=check_max_pixels_option,
-              help="Largest image (width x height, per view) accepted; the network needs ~1 KB of memory a pixel.")
+              help="Largest image (width x height, per view) accepted; the network needs ~1.3 KB of memory a pixel.")
 def main(left, right, output, focal_px, baseline_mm, doffs_px, as_json, save_rectified, ply, no_alignment_check,
-         stacked, max_pixels, **estimator) -> None:
+         stacked, depth_scale, max_pixels, **estimator) -> None:
     """Depth in millimetres from a stereo endoscope pair: LEFT RIGHT images, folders of images, or videos.
 
     Folders pair by file name: the same names on both sides, or names that differ only by a left/right word
@@ -413,11 +416,12 @@ def main(left, right, output, focal_px, baseline_mm, doffs_px, as_json, save_rec
         result = estimator.predict(l, r, rows=video_rows)
         if from_video and video_rows is None:
             video_rows = result.rows
-        written = write_outputs(result, output, stem, save_rectified=save_rectified, ply=ply)
-        entry = {"left": l_name, "right": r_name, "files": [absolute(p) for p in written], **summary(result)}
+        written = write_outputs(result, output, stem, save_rectified=save_rectified, ply=ply, depth_scale=depth_scale)
+        entry = {"left": l_name, "right": r_name, "files": [absolute(p) for p in written],
+                 **summary(result, depth_scale)}
         report.append(entry)
         if not as_json:
-            for w in result.warnings:
+            for w in entry["warnings"]:
                 progress.write(f"{PROG}: warning: {stem}: {w}", file=sys.stderr)
             stats = entry["depth_mm"]
             depth_text = (f"median depth {stats['median']:.1f} mm, {stats['valid_fraction']:.0%} valid"

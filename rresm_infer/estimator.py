@@ -29,8 +29,8 @@ from .cascade import DEFAULT_PRESET, LATENCY_LADDER, PRESETS, Preset, budget_siz
 from .depth import depth_and_valid, image_evidence, points_from_disparity, q_matrix, valid_disparity
 from .errors import CalibrationError, ImageError, InferenceError
 from .field_stop import find_field_stop
-from .formats import PNG_SCALE
 from .images import DEFAULT_MAX_PIXELS, check_color_order, check_max_pixels, convert_color_order, load_pair
+from .memory import check_aspect, check_fits_in_memory
 from .padding import (MAX_DISPARITY_ENLARGEMENT, MAX_UPSCALE, disparity_enlargement, network_size, pad_to_multiple,
                       padding_for, resize_disparity, resize_image, unpad)
 from .range_check import beyond_range, beyond_range_warning, probe_size, range_symptom
@@ -56,13 +56,12 @@ MIN_NETWORK_SIDE_PX = 256
 MIN_DISPARITY_PX = 2.0
 # Larger than any camera's shorter side: a model asking for more is a broken file, not a recommendation.
 MAX_MIN_NETWORK_SIDE = 8192
-# Depth PNGs store round(mm * 256) in uint16: anything above this is written as 0 (unknown).
-PNG_MAX_DEPTH_MM = 65535 / PNG_SCALE
 # Pixels whose network confidence (graph output ``confidence``, metadata ``confidence_definition``) is below this
 # are not valid. Measured with the shipped graph (14,325 steps, rows re-aligned) on the four shared real GT frames
 # (Middlebury Motorcycle, Teddy, Cones, KITTI 000005): 0.8 drops 7.7-12.0 % of their GT pixels, 46-59 % of the
 # dropped with an error over 3 px; the EPE of what stays is 0.68-0.76 of the whole.
 DEFAULT_MIN_CONFIDENCE = 0.8
+NO_DEPTH_WARNING = "no calibration and no focal_px/baseline_mm: depth not computed, disparity only"
 
 
 @contextmanager
@@ -376,7 +375,14 @@ class DepthEstimator:
         fit = _checked_fit(rows, "rows") if rows is not None else self.fixed_rows
         left_img, right_img = self._load(left, right, fit)
         h, w = left_img.shape[:2]
-        result = self._predict(left_img, right_img, self.network_size(w, h), self._preset(w, h), fit)
+        name = None if isinstance(left, np.ndarray) else left
+        check_aspect(w, h, name)
+        try:
+            result = self._predict(left_img, right_img, self.network_size(w, h), self._preset(w, h), fit)
+        except InferenceError as e:  # a run refused for memory names the network size; the input is named here
+            if e.path is None and name is not None:
+                raise InferenceError(str(e), name) from None
+            raise
         for message in result.warnings:
             log.warning("%s: %s", left if not isinstance(left, np.ndarray) else "pair", message)
         return result
@@ -427,7 +433,7 @@ class DepthEstimator:
             depth = None
             if focal is not None:
                 depth, valid = depth_and_valid(disparity, focal, baseline, valid, doffs)
-            warnings += _output_warnings(disparity, depth, valid, content, max_disp, focal, baseline, doffs)
+            warnings += _output_warnings(disparity, valid, content, max_disp, focal, baseline, doffs)
         return StereoResult(
             disparity=_frozen(disparity.astype(np.float32, copy=False)),
             depth=_frozen(depth),
@@ -553,7 +559,11 @@ class DepthEstimator:
     def _run_at(self, left: np.ndarray, right: np.ndarray, net_size: tuple[int, int],
                 timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray | None]:
         """The network's (disparity, confidence or None) for the rectified pair resized to ``net_size``, unpadded
-        and checked finite (the padded border is not ours to judge): H x W maps at network resolution."""
+        and checked finite (the padded border is not ours to judge): H x W maps at network resolution. Refused
+        before anything is allocated where the machine has not the memory the run needs (``memory.py``)."""
+        pad = padding_for(net_size[1], net_size[0], self.session.pad_multiple)
+        check_fits_in_memory(net_size[1] + pad.bottom, net_size[0] + pad.right, self.session.max_disparity,
+                             what=f"for a {left.shape[1]}x{left.shape[0]} pair, the network input")
         with _timed(timings, "preprocess"):
             batch_l, pad = pad_to_multiple(self._to_network(left, net_size), self.session.pad_multiple)
             batch_r, _ = pad_to_multiple(self._to_network(right, net_size), self.session.pad_multiple)
@@ -772,17 +782,17 @@ def _small_input_warning(w: int, h: int, net_size: tuple[int, int], scale: float
 
 
 def _output_warnings(
-    disparity: np.ndarray, depth: np.ndarray | None, valid: np.ndarray, content: np.ndarray,
+    disparity: np.ndarray, valid: np.ndarray, content: np.ndarray,
     max_disp: float, focal: float | None, baseline: float | None, doffs: float = 0.0,
 ) -> list[str]:
-    """Warnings about what came out: too little valid, a median depth the rig cannot measure, saturation, clipping."""
+    """Warnings about what came out: too little valid, a median depth the rig cannot measure, saturation. (What the
+    depth PNG cannot hold is the writer's: ``writers.depth_png_warning``.)"""
     found = [_low_valid_warning(valid, content)]
     if focal is None:
-        found.append("no calibration and no focal_px/baseline_mm: depth not computed, disparity only")
+        found.append(NO_DEPTH_WARNING)
     else:
         fb = focal * baseline  # type: ignore[operator]
         found.append(_median_depth_warning(disparity, content, max_disp, fb, doffs))
-        found.append(_png_clipping_warning(depth))
     saturated = float(np.mean(disparity >= max_disp))
     if saturated > 0.01:
         found.append(f"{saturated:.1%} of disparities reach max_disparity {max_disp:g} px: scene too close")
@@ -821,17 +831,4 @@ def _median_depth_warning(
         f"median depth {depth} (disparity {median:.2f} px) is outside what this calibration measures, "
         f"{near}..{far} (disparities {MIN_DISPARITY_PX:g}..{max_disp:g} px): "
         "check the focal length, baseline and left/right order"
-    )
-
-
-def _png_clipping_warning(depth: np.ndarray | None) -> str | None:
-    if depth is None:
-        return None
-    with np.errstate(invalid="ignore"):
-        clipped = int(np.count_nonzero(depth > PNG_MAX_DEPTH_MM))
-    if clipped == 0:
-        return None
-    return (
-        f"{clipped} pixels ({clipped / depth.size:.1%}) lie beyond {PNG_MAX_DEPTH_MM:.2f} mm, which the uint16 "
-        "depth PNG (mm x 256) stores as 0 (unknown); the float TIFF holds them"
     )

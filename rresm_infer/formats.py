@@ -12,6 +12,7 @@ import stat
 import sys
 import tempfile
 import threading
+import zlib
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
@@ -374,28 +375,70 @@ def _probe_writable(path: Path, existing: Path) -> None:
                 pass  # no longer empty: another run writes there now
 
 
+# The tEXt keyword under which our uint16 PNGs record their scale, so a reader needs no outside knowledge of it.
+PNG_SCALE_KEY = "scale"
+
+
 def encode_uint16_png(values: np.ndarray, scale: float = PNG_SCALE) -> bytes:
-    """Float map -> uint16 PNG bytes of round(value * scale); NaN, inf, <= 0 and overflow become 0 (unknown)."""
+    """Float map -> uint16 PNG bytes of round(value * scale), the scale in a tEXt chunk (:data:`PNG_SCALE_KEY`);
+    NaN, inf, <= 0 and overflow become 0 (unknown)."""
+    if not (isinstance(scale, (int, float, np.number)) and 0 < scale < float("inf")):
+        raise ValueError(f"scale must be a positive, finite number, got {scale!r}")
     v = np.asarray(values, dtype=np.float64) * scale
     ok = np.isfinite(v) & (v > 0) & (v <= 65535)
     out = np.where(ok, np.rint(np.where(ok, v, 0)), 0).astype(np.uint16)
     success, buf = cv2.imencode(".png", out)
     if not success:
         raise ImageError("could not encode a uint16 PNG")
-    return buf.tobytes()
+    return with_png_text(buf.tobytes(), {PNG_SCALE_KEY: f"{float(scale):g}"})
+
+
+def with_png_text(png: bytes, text: Mapping[str, str]) -> bytes:
+    """``png`` with a tEXt chunk per (keyword, Latin-1 text) inserted after its IHDR chunk."""
+    ihdr_end = 8 + 4 + 4 + 13 + 4  # signature, IHDR's length, type, 13 data bytes and CRC
+    chunks = b""
+    for key, value in text.items():
+        body = b"tEXt" + key.encode("latin-1") + b"\0" + value.encode("latin-1")
+        chunks += len(body[4:]).to_bytes(4, "big") + body + zlib.crc32(body).to_bytes(4, "big")
+    return png[:ihdr_end] + chunks + png[ihdr_end:]
+
+
+def png_text(data: bytes) -> dict[str, str]:
+    """The tEXt chunks of PNG ``data`` before its image data, keyword -> text; {} for anything else."""
+    found: dict[str, str] = {}
+    pos = 8
+    while data[:8] == b"\x89PNG\r\n\x1a\n" and pos + 8 <= len(data):
+        length, kind = int.from_bytes(data[pos:pos + 4], "big"), data[pos + 4:pos + 8]
+        if kind == b"IDAT":
+            break
+        if kind == b"tEXt":
+            key, _, value = data[pos + 8:pos + 8 + length].partition(b"\0")
+            found[key.decode("latin-1")] = value.decode("latin-1")
+        pos += 12 + length
+    return found
 
 
 def write_uint16_png(path: str | Path, values: np.ndarray, scale: float = PNG_SCALE) -> None:
     atomic_write(path, encode_uint16_png(values, scale))
 
 
-def read_uint16_png(path: str | Path, scale: float = PNG_SCALE) -> np.ndarray:
-    """uint16 PNG -> float32 map of value / scale, NaN where the file holds 0."""
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+def read_uint16_png(path: str | Path, scale: float | None = None) -> np.ndarray:
+    """uint16 PNG -> float32 map of value / scale, NaN where the file holds 0. ``scale`` None: the one the file
+    records (:func:`encode_uint16_png`), else :data:`PNG_SCALE`."""
+    data = read_regular_file(path, ImageError, "image", 1 << 31)
+    raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise ImageError("not a readable image", path)
     if raw.ndim != 2 or raw.dtype != np.uint16:
         raise ImageError(f"expected a single-channel uint16 PNG, got {raw.dtype} with shape {raw.shape}", path)
+    if scale is None:
+        recorded = png_text(data).get(PNG_SCALE_KEY)
+        try:
+            scale = PNG_SCALE if recorded is None else float(recorded)
+        except ValueError:
+            raise ImageError(f"the PNG's {PNG_SCALE_KEY} text is {recorded[:20]!r}, not a number", path) from None
+        if not 0 < scale < float("inf"):
+            raise ImageError(f"the PNG's {PNG_SCALE_KEY} text is {recorded!r}, not a positive scale", path)
     out = raw.astype(np.float32) / np.float32(scale)
     out[raw == 0] = np.nan
     return out

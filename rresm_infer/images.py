@@ -15,7 +15,7 @@ What is accepted, and why (anything else is an ImageError naming the file):
 Files are read only when they are regular files (a FIFO would block, /dev/zero read without end), and only after
 the header's width x height (PNG IHDR, JPEG SOF, TIFF IFD0, BMP) is within ``max_pixels`` per view. The default,
 :data:`DEFAULT_MAX_PIXELS`, is DCI 4K (4096 x 2160), the largest sensor of current surgical endoscopes: the network
-needs about 1 KB of memory per pixel (840 bytes measured at 512x640), so that is ~9 GB; pass ``max_pixels`` (or
+needs about 1.3 KB of memory per pixel (``memory.py``), so that is ~11 GiB; pass ``max_pixels`` (or
 ``rresm-infer --max-pixels``) to go beyond it. A JPEG's or PNG's EXIF orientation (APP1 Exif segment, eXIf
 chunk) turns it upright as ``cv2.imread`` does, which ``cv2.imdecode(..., IMREAD_UNCHANGED)`` (keeping 16 bits and
 alpha) does not: a file and ``cv2.imread`` of it give the same pair. Decoders' own messages (libpng, libjpeg write

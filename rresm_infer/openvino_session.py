@@ -131,7 +131,7 @@ class OpenVINOSession(NetworkSession):
 
     def run_outputs(self, left: np.ndarray, right: np.ndarray) -> NetworkOutput:
         """N x 3 x H x W float32 RGB [0, 1] pair -> the disparity and (where the graph has it) the confidence."""
-        check_pair(left, right, self.pad_multiple, self.path)
+        check_pair(left, right, self.pad_multiple, self.max_disparity, self.path)
         try:
             compiled, requests = self._compiled_for(tuple(left.shape))
             try:

@@ -64,7 +64,7 @@ def network_size(width: int, height: int, scale: float, min_side: int = 0) -> tu
 
 
 # A second pass enlarges the network's input by at most this much more (what docs/accuracy.md measured, up to 1.5x),
-# and to at most this many pixels: the graph needs about 1 KB of memory a pixel.
+# and to at most this many pixels: the graph needs about 1.3 KB of memory a pixel (memory.py).
 MAX_DISPARITY_ENLARGEMENT = 1.5
 MAX_ENLARGED_PIXELS = 1920 * 1080
 # The share of a first pass's disparities that a second pass brings up to its target: its upper tail, so that one

@@ -21,6 +21,7 @@ import numpy as np
 
 from .errors import InferenceError, ModelError, ProviderError
 from .formats import c_stderr_captured, library_said, require_regular_file
+from .memory import check_fits_in_memory
 
 log = logging.getLogger(__name__)
 # onnxruntime prints its own coloured warnings and errors on stderr unasked, even on import (its telemetry's "Failed
@@ -55,11 +56,6 @@ _ONNX_MAGIC_MIN_BYTES = 16
 # A graph's padding multiple above this is no RRESM graph (the shipped one pads to 32): 100000 would pad every
 # frame to 100000 x 100000, a 112 GiB input.
 MAX_PAD_MULTIPLE = 256
-# Network memory per padded input pixel, batch 1: 840 bytes measured at 512x640 for the shipped graph (cost volume,
-# hourglass, onnxruntime's arena), rounded up. Inputs that need more than the machine has free are refused before
-# onnxruntime allocates: its allocation failure would read like a broken model.
-NETWORK_BYTES_PER_PIXEL = 1024
-
 ProviderSpec = str | tuple[str, Mapping[str, object]]
 
 
@@ -220,6 +216,9 @@ class StereoSession(NetworkSession):
         if intra_op_threads is not None:
             options.intra_op_num_threads = int(intra_op_threads)
         options.log_severity_level = _ORT_LOG_SEVERITY
+        # A memory pattern is one block planned per input shape and kept in the CPU arena: over many sizes the
+        # arena holds their largest (docs/robustness.md), and on CPU the plan saves next to nothing.
+        options.enable_mem_pattern = plan.providers[0] != _CPU
         self._session = self._create(options, plan)
         self.providers: tuple[str, ...] = tuple(self._session.get_providers())
         if plan.required is not None and (not self.providers or self.providers[0] != plan.required):
@@ -253,6 +252,7 @@ class StereoSession(NetworkSession):
         except Exception as e:  # onnxruntime raises its own pybind types (InvalidProtobuf, Fail, ...)
             error = e
         if plan.providers != [_CPU]:
+            options.enable_mem_pattern = False  # a CPU session, as above
             try:
                 session = make([_CPU], [{}])
             except Exception:
@@ -283,7 +283,7 @@ class StereoSession(NetworkSession):
 
     def run_outputs(self, left: np.ndarray, right: np.ndarray) -> NetworkOutput:
         """N x 3 x H x W float32 RGB [0, 1] pair -> the disparity and (where the graph has it) the confidence."""
-        check_pair(left, right, self.pad_multiple, self.path)
+        check_pair(left, right, self.pad_multiple, self.max_disparity, self.path)
         try:
             if self.io_binding:
                 maps = self._run_with_iobinding(left, right)
@@ -337,7 +337,8 @@ def checked_output(maps: Sequence[np.ndarray], shape: tuple[int, ...], path: Pat
     return NetworkOutput(disparity, maps[1].astype(np.float32, copy=False) if len(maps) > 1 else None)
 
 
-def check_pair(left: np.ndarray, right: np.ndarray, pad_multiple: int, path: Path | None = None) -> None:
+def check_pair(left: np.ndarray, right: np.ndarray, pad_multiple: int, max_disparity: int,
+               path: Path | None = None) -> None:
     """A network input pair as the graph contract wants it and that fits in memory, or an InferenceError."""
     for name, x in (("left", left), ("right", right)):
         if x.dtype != np.float32 or x.ndim != 4 or x.shape[1] != 3:
@@ -346,36 +347,7 @@ def check_pair(left: np.ndarray, right: np.ndarray, pad_multiple: int, path: Pat
             raise InferenceError(f"{name} H and W must be multiples of {pad_multiple}, got {x.shape}")
     if left.shape != right.shape:
         raise InferenceError(f"left {left.shape} and right {right.shape} differ")
-    check_fits_in_memory(left.shape, path)
-
-
-def available_memory() -> int | None:
-    """Bytes this process can still allocate: MemAvailable, capped by a cgroup v2 limit; None where unknown."""
-    values = []
-    try:
-        with open("/proc/meminfo", encoding="ascii") as f:
-            values += [int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:")]
-    except (OSError, ValueError, IndexError):
-        pass
-    try:
-        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
-        if limit != "max":
-            values.append(int(limit) - int(Path("/sys/fs/cgroup/memory.current").read_text()))
-    except (OSError, ValueError):
-        pass
-    return min(values) if values else None
-
-
-def check_fits_in_memory(shape: tuple[int, ...], path: Path | None = None) -> None:
-    """An InferenceError, before onnxruntime or OpenVINO allocate, when an N x 3 x H x W input cannot fit."""
-    n, _, h, w = shape
-    need = n * h * w * NETWORK_BYTES_PER_PIXEL
-    free = available_memory()
-    if free is not None and need > free:
-        raise InferenceError(
-            f"a {w}x{h} network input needs about {need / 2**30:.1f} GiB, and {max(free, 0) / 2**30:.1f} GiB is "
-            "free; use a smaller scale (--scale) or smaller images", path,
-        )
+    check_fits_in_memory(left.shape[2], left.shape[3], max_disparity, path, batch=left.shape[0])
 
 
 def int_metadata(metadata: Mapping[str, str], key: str, path: Path, maximum: int | None = None) -> int:

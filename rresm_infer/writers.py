@@ -5,8 +5,10 @@ then renamed into place together (``formats.write_all_or_nothing``). A failed re
 way of one output) or a SIGINT/SIGTERM leaves the previous outputs of that pair as they were and no temporaries.
 
 The uint16 PNGs (value x 256, 0 = unknown) hold 0..255.99 mm and 0..255.99 px; anything beyond is stored as
-unknown, so use the float TIFF where depths can be larger. ``<stem>_confidence.png`` is uint8, round(255 x
-confidence), written where the model has a confidence output.
+unknown, so use the float TIFF, or a smaller ``depth_scale`` for the depth PNG, where depths can be larger. Each
+PNG records its scale in a tEXt chunk (``formats.read_uint16_png`` reads it back). ``<stem>_confidence.png`` is
+uint8, round(255 x confidence), written where the model has a confidence output. Without depth the disparity gets
+the colour picture, ``<stem>_disparity_color.png``.
 """
 from __future__ import annotations
 
@@ -19,16 +21,21 @@ import numpy as np
 from .depth import depth_statistics
 from .errors import ImageError
 from .estimator import StereoResult
-from .formats import check_output_folder, encode_uint16_png, write_all_or_nothing
+from .formats import PNG_SCALE, check_output_folder, encode_uint16_png, write_all_or_nothing
 from .images import convert_color_order
 
-# The colour map's legend, to the right of the depth image (bar, ticks, unit) and below it (what the colours mean).
+# The colour map's legend, to the right of the map (bar, ticks, unit) and below it (what the colours mean).
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _INK = (0, 0, 0)
 _MARGIN = 4  # px around the legend and between text boxes
 _BAR_GAP, _BAR_WIDTH, _TICK_LENGTH = 6, 16, 5
 _MAX_TICKS = 5
 LEGEND_LINES = ("colours: 2-98 % range", "black: no valid depth")
+DISPARITY_LEGEND_LINES = ("colours: 2-98 % range", "black: no valid disparity")
+COLORMAP = cv2.COLORMAP_TURBO
+# The part of TURBO the maps use, far to near: both of its own ends are dark (L* 12 blue, 24 red) and would read as
+# the black of an invalid pixel; levels 32..224 keep L* at 46 or more.
+MAP_LEVELS = (32, 224)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,8 +69,10 @@ class LegendLayout:
         return tuple(label for _, label in self.ticks) + self.labels
 
 
-def legend_layout(height: int, width: int, lo: float, hi: float) -> LegendLayout:
-    """Layout for a ``height`` x ``width`` depth image whose colours span ``lo``..``hi`` mm.
+def legend_layout(height: int, width: int, top: float, bottom: float, unit: str = "mm",
+                  lines: tuple[str, ...] = LEGEND_LINES) -> LegendLayout:
+    """Layout for a ``height`` x ``width`` map whose colour bar runs from ``top`` (near, its warm end) to
+    ``bottom`` (far), in ``unit``, with the legend ``lines`` under the picture.
 
     The picture grows beyond the image where the legend needs room: to the right for the widest tick value, down for
     a bar with two ticks at least and for the legend lines.
@@ -74,23 +83,23 @@ def legend_layout(height: int, width: int, lo: float, hi: float) -> LegendLayout
     bar_x = width + _BAR_GAP
     text_x = bar_x + _BAR_WIDTH + _TICK_LENGTH + 2
     # A tick's value is centred on its row: its box reaches th/2 above it and th/2 + base below.
-    unit = Label("mm", (text_x, _MARGIN + th), scale)
-    top = unit.box()[3] + _MARGIN + th - th // 2
-    body = max(height, top + line + th // 2 + base + _MARGIN)  # room for two ticks at the least
-    bottom = body - (th // 2 + base + _MARGIN)
-    count = int(max(2, min(_MAX_TICKS, 1 + (bottom - top) // line)))
-    values = np.linspace(lo, hi, count)
-    step = float(hi - lo) / (count - 1)
+    unit_label = Label(unit, (text_x, _MARGIN + th), scale)
+    first = unit_label.box()[3] + _MARGIN + th - th // 2
+    body = max(height, first + line + th // 2 + base + _MARGIN)  # room for two ticks at the least
+    last = body - (th // 2 + base + _MARGIN)
+    count = int(max(2, min(_MAX_TICKS, 1 + (last - first) // line)))
+    values = np.linspace(top, bottom, count)
+    step = abs(float(bottom - top)) / (count - 1)
     decimals = 0 if step >= 1 else 1 if step >= 0.1 else 2  # ticks that differ must read differently
     ticks = []
     for i, value in enumerate(values):
-        y = int(round(top + i * (bottom - top) / (count - 1)))
+        y = int(round(first + i * (last - first) / (count - 1)))
         ticks.append((y, Label(f"{value:.{decimals}f}", (text_x, y + th // 2), scale)))
-    lines = tuple(Label(text, (_MARGIN, body + _MARGIN + th + i * line), scale) for i, text in enumerate(LEGEND_LINES))
-    right = max(label.box()[2] for label in (unit, *(t for _, t in ticks), *lines)) + _MARGIN
-    total_h = lines[-1].box()[3] + _MARGIN
-    return LegendLayout((total_h, max(right, width)), (bar_x, top, bar_x + _BAR_WIDTH, bottom + 1), tuple(ticks),
-                        (unit, *lines))
+    texts = tuple(Label(text, (_MARGIN, body + _MARGIN + th + i * line), scale) for i, text in enumerate(lines))
+    right = max(label.box()[2] for label in (unit_label, *(t for _, t in ticks), *texts)) + _MARGIN
+    total_h = texts[-1].box()[3] + _MARGIN
+    return LegendLayout((total_h, max(right, width)), (bar_x, first, bar_x + _BAR_WIDTH, last + 1), tuple(ticks),
+                        (unit_label, *texts))
 
 
 def encode_image(suffix: str, image: np.ndarray) -> bytes:
@@ -101,7 +110,7 @@ def encode_image(suffix: str, image: np.ndarray) -> bytes:
 
 
 def depth_range(depth: np.ndarray) -> tuple[float, float]:
-    """The colour map's range: 2nd..98th percentile of the valid depths, so a few outliers do not flatten it."""
+    """The colour map's range: 2nd..98th percentile of the valid values, so a few outliers do not flatten it."""
     finite = depth[np.isfinite(depth)]
     if finite.size == 0:
         return 0.0, 1.0
@@ -109,29 +118,45 @@ def depth_range(depth: np.ndarray) -> tuple[float, float]:
     return (lo, hi) if hi > lo else (lo, lo + 1.0)
 
 
-def colorize_depth(depth: np.ndarray, colormap: int = cv2.COLORMAP_TURBO) -> np.ndarray:
-    """BGR uint8 picture of the depth (near = red, far = blue), invalid black, with a colour bar labelled in mm and
-    a legend saying that the colours span the 2-98 % range and that black is no valid depth. The depth image is
-    the picture's top-left ``depth.shape``; the legend takes the rest (:func:`legend_layout`)."""
-    h, w = depth.shape
-    lo, hi = depth_range(depth)
-    finite = np.isfinite(depth)
-    # Near is drawn warm: invert so the smallest depth maps to the top of TURBO (red).
-    level = np.where(finite, 255.0 * (hi - np.clip(depth, lo, hi)) / (hi - lo), 0).astype(np.uint8)
-    picture = cv2.applyColorMap(level, colormap)
+def map_colors(nearness: np.ndarray) -> np.ndarray:
+    """BGR uint8 colours of ``nearness`` in [0, 1] (0 far: blue, 1 near: red) from :data:`MAP_LEVELS` of TURBO."""
+    lo, hi = MAP_LEVELS
+    level = np.rint(lo + (hi - lo) * np.clip(nearness, 0.0, 1.0)).astype(np.uint8)
+    return cv2.applyColorMap(level, COLORMAP)
+
+
+def colorize(values: np.ndarray, near_is_large: bool, unit: str, lines: tuple[str, ...]) -> np.ndarray:
+    """BGR uint8 picture of a map (near = red, far = blue; ``near_is_large`` for a disparity), invalid black, with a
+    colour bar labelled in ``unit`` and the legend ``lines``. The map is the picture's top-left ``values.shape``; the
+    legend takes the rest (:func:`legend_layout`)."""
+    h, w = values.shape
+    lo, hi = depth_range(values)
+    finite = np.isfinite(values)
+    nearness = (np.where(finite, values, lo) - lo) / (hi - lo)
+    picture = map_colors(nearness if near_is_large else 1.0 - nearness)
     picture[~finite] = 0
 
-    layout = legend_layout(h, w, lo, hi)
+    layout = legend_layout(h, w, *((hi, lo) if near_is_large else (lo, hi)), unit=unit, lines=lines)
     canvas = np.full((*layout.size, 3), 255, dtype=np.uint8)
     canvas[:h, :w] = picture
     x0, y0, x1, y1 = layout.bar
-    ramp = np.linspace(255, 0, y1 - y0).astype(np.uint8)[:, None]
-    canvas[y0:y1, x0:x1] = cv2.applyColorMap(np.repeat(ramp, x1 - x0, axis=1), colormap)
+    ramp = np.linspace(1.0, 0.0, y1 - y0)[:, None]
+    canvas[y0:y1, x0:x1] = map_colors(np.repeat(ramp, x1 - x0, axis=1))
     for y, label in layout.ticks:
         cv2.line(canvas, (x1, y), (x1 + _TICK_LENGTH, y), _INK, 1)
     for label in layout.texts():
         label.draw(canvas)
     return canvas
+
+
+def colorize_depth(depth: np.ndarray) -> np.ndarray:
+    """The depth's colour picture: near red, far blue, invalid black, a bar in mm (:func:`colorize`)."""
+    return colorize(depth, False, "mm", LEGEND_LINES)
+
+
+def colorize_disparity(disparity: np.ndarray) -> np.ndarray:
+    """The disparity's colour picture, NaN where invalid: large (near) red, small blue, a bar in px."""
+    return colorize(disparity, True, "px", DISPARITY_LEGEND_LINES)
 
 
 def confidence_image(confidence: np.ndarray) -> np.ndarray:
@@ -156,18 +181,38 @@ def encode_ply(points: np.ndarray, colors: np.ndarray | None = None) -> bytes:
     return ("\n".join(header) + "\n").encode("ascii") + rows.tobytes()
 
 
+def depth_png_warning(depth: np.ndarray | None, scale: float = PNG_SCALE) -> str | None:
+    """What the uint16 depth PNG at ``scale`` cannot hold (deeper than 65535 / scale mm), and the scale that would."""
+    if depth is None:
+        return None
+    deepest = 65535 / scale
+    with np.errstate(invalid="ignore"):
+        clipped = int(np.count_nonzero(depth > deepest))
+    if clipped == 0:
+        return None
+    valid = int(np.count_nonzero(np.isfinite(depth)))
+    which = "all valid pixels" if clipped == valid else f"{clipped} of the {valid} valid pixels ({clipped / valid:.1%})"
+    fits = 2.0 ** np.floor(np.log2(65535 / float(np.nanmax(depth))))
+    return (f"{which} lie beyond {np.floor(deepest * 100) / 100:.2f} mm, which the uint16 depth PNG (mm x "
+            f"{scale:g}) stores as 0 (unknown); the float TIFF holds them, and --depth-scale {fits:g} (depth_scale=) "
+            f"a PNG up to {65535 / fits:.0f} mm")
+
+
 def encode_outputs(
-    result: StereoResult, stem: str, save_rectified: bool = False, ply: bool = False
+    result: StereoResult, stem: str, save_rectified: bool = False, ply: bool = False,
+    depth_scale: float = PNG_SCALE,
 ) -> dict[str, bytes]:
-    """File name -> content for one pair."""
+    """File name -> content for one pair; the depth PNG holds round(mm x ``depth_scale``)."""
     files: dict[str, bytes] = {}
     valid_disparity = np.where(result.valid, result.disparity, np.nan)
     if result.depth is not None:
-        files[f"{stem}_depth.png"] = encode_uint16_png(result.depth)
+        files[f"{stem}_depth.png"] = encode_uint16_png(result.depth, depth_scale)
         files[f"{stem}_depth.tiff"] = encode_image(".tiff", result.depth.astype(np.float32))
     files[f"{stem}_disparity.png"] = encode_uint16_png(valid_disparity)
     if result.depth is not None:
         files[f"{stem}_depth_color.png"] = encode_image(".png", colorize_depth(result.depth))
+    else:
+        files[f"{stem}_disparity_color.png"] = encode_image(".png", colorize_disparity(valid_disparity))
     if result.confidence is not None:
         files[f"{stem}_confidence.png"] = encode_image(".png", confidence_image(result.confidence))
     if save_rectified:
@@ -180,18 +225,21 @@ def encode_outputs(
 
 
 def write_outputs(
-    result: StereoResult, out_dir: str | Path, stem: str, save_rectified: bool = False, ply: bool = False
+    result: StereoResult, out_dir: str | Path, stem: str, save_rectified: bool = False, ply: bool = False,
+    depth_scale: float = PNG_SCALE,
 ) -> list[Path]:
     """Write one pair's files into ``out_dir`` (created if needed); returns the paths, in writing order."""
     out_dir = Path(out_dir)
-    files = encode_outputs(result, stem, save_rectified=save_rectified, ply=ply)
+    files = encode_outputs(result, stem, save_rectified=save_rectified, ply=ply, depth_scale=depth_scale)
     check_output_folder(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     return write_all_or_nothing({out_dir / name: data for name, data in files.items()})
 
 
-def summary(result: StereoResult) -> dict:
-    """JSON-ready statistics of one result."""
+def summary(result: StereoResult, depth_scale: float = PNG_SCALE) -> dict:
+    """JSON-ready statistics of one result, its files written with ``depth_scale``: the result's warnings and what
+    the depth PNG could not hold."""
+    png_warning = depth_png_warning(result.depth, depth_scale)
     return {
         "valid_fraction": round(float(result.valid.mean()), 4),  # of the disparity, with or without depth
         "depth_mm": depth_statistics(result.depth),
@@ -201,7 +249,8 @@ def summary(result: StereoResult) -> dict:
         "refined_levels": [list(size) for size in result.levels],
         "timings_ms": {k: round(v, 3) for k, v in result.timings.items()},
         "providers": list(result.providers),
-        "warnings": list(result.warnings),
+        "warnings": [*result.warnings, *([png_warning] if png_warning else [])],
+        "depth_png_scale": None if result.depth is None else depth_scale,
         "alignment": None if result.alignment is None else result.alignment.as_dict(),
         "rows": None if result.rows is None else {**result.rows.as_dict(), "realigned": result.rows_realigned},
         "field_stop_fraction": round(result.field_stop_fraction, 4),

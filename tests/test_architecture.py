@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 PACKAGE = REPO / "rresm_infer"
 
 RUNTIME_MODULES = {"__init__", "__main__", "alignment", "calibration", "calibration_formats", "cascade", "cli", "depth",
-                   "edge_snap", "errors", "estimator", "field_stop", "formats", "igtl", "images", "live",
+                   "edge_snap", "errors", "estimator", "field_stop", "formats", "igtl", "images", "live", "memory",
                    "openvino_session", "padding", "photometric", "range_check", "rectification", "session", "stream",
                    "writers"}
 

@@ -694,3 +694,67 @@ def test_cli_several_folders_and_scales(tmp_path, constant_model):
     assert methods["model"]["pairs"] == 2 and methods["model"]["epe"] == 0.0  # the toy model answers 10 px
     assert methods["model@0.5"]["epe"] == pytest.approx(SHIFT / 2)  # ... also at half size, where the truth is 5
     assert "EPE<8" in result.output and "model@0.5" in result.output
+
+
+def test_cli_limit_applies_to_each_data_folder(tmp_path, constant_model):
+    """--limit 1 with two folders scores the first pair of each, not the first pair of all (which dropped the second
+    folder without a word)."""
+    a = write_plain_layout(tmp_path / "a", 3)
+    b = write_middlebury_scene(tmp_path / "b" / "Toy")
+    write_middlebury_scene(tmp_path / "b" / "Zed", seed=1)
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, [str(a), str(b.parent), "--model", str(constant_model), "--limit", "1",
+                                       "--out", str(out), "--provider", "cpu"])
+    assert result.exit_code == 0, result.output
+    with open(out / "per_pair.csv") as f:
+        pairs = sorted({row["pair"] for row in csv.DictReader(f)})
+    assert pairs == ["000", "Toy"]
+
+
+def test_cli_says_nothing_of_depth_on_disparity_sets(tmp_path, constant_model):
+    """A disparity set has no depth geometry on purpose: the estimator's "depth not computed" line is not shown."""
+    import subprocess
+    import sys
+
+    data = write_plain_layout(tmp_path / "plain", 1)
+    done = subprocess.run([sys.executable, "-m", "rresm_infer.evaluation.evaluate", str(data), "--model",
+                           str(constant_model), "--out", str(tmp_path / "out"), "--provider", "cpu"],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "depth not computed" not in done.stderr and (tmp_path / "out" / "summary.json").is_file()
+
+
+def test_the_toolkit_naming_of_a_keyframe_is_accepted(tmp_path):
+    """left_<N>.png right_<N>.png left_depthmap_<N>.png and an endoscope_calibration*.yaml (the SCARED toolkit's
+    copy of dataset 5 keyframe 1): a keyframe; what is missing is named."""
+    folder = tmp_path / "d5"
+    folder.mkdir()
+    for name in ("left_51.png", "right_51.png", "endoscope_calibration_RECONSTRUCTED.yaml"):
+        (folder / name).write_bytes(b"x")
+    with pytest.raises(ImageError, match="SCARED keyframe without left_depthmap_51.png"):
+        find_keyframes(folder)
+    (folder / "left_depthmap_51.png").write_bytes(b"x")
+    (kf,) = find_keyframes(folder)
+    assert (kf.name, kf.left.name, kf.right.name, kf.gt.name, kf.calibration.name) == (
+        "d5", "left_51.png", "right_51.png", "left_depthmap_51.png", "endoscope_calibration_RECONSTRUCTED.yaml")
+    (folder / "endoscope_calibration_other.yaml").write_bytes(b"x")
+    with pytest.raises(ImageError, match="2 endoscope_calibration"):
+        find_keyframes(folder)
+
+
+def test_cli_on_the_shared_scared_folder_as_it_is(shared_data, tmp_path, constant_model):
+    """The shared folder itself (left_51.png ...), no renaming: scored as the keyframe laid out by hand above is."""
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, [str(SCARED_D5K1), "--model", str(constant_model), "--out", str(out),
+                                       "--provider", "cpu", "--preset", "full"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["protocol"] == "keyframe"
+    gt = read_gt_depth(SCARED_D5K1 / "left_depthmap_51.png")
+    from rresm_infer.calibration import StereoCalibration
+    from rresm_infer.rectification import StereoRectifier
+
+    calibration = StereoCalibration.from_file(SCARED_D5K1 / "endoscope_calibration_RECONSTRUCTED.yaml")
+    rect = StereoRectifier(calibration, (1280, 1024))
+    expected = float(np.nanmean(np.abs(rect.focal_px * rect.baseline_mm / 10 - gt)))
+    assert summary["methods"]["model"]["depth_mae_mm"] == pytest.approx(expected, rel=0.05)

@@ -176,7 +176,8 @@ def test_json_without_depth_gives_the_disparitys_valid_fraction(constant_model, 
                           capture_output=True, text=True, timeout=120)
     pair = json.loads(done.stdout)["pairs"][0]
     assert pair["depth_mm"]["valid_fraction"] == 0.0 and 0.5 < pair["valid_fraction"] <= 1.0
-    assert [Path(f).name for f in pair["files"]] == ["l_disparity.png"]  # the toy graph has no confidence output
+    # the toy graph has no confidence output
+    assert [Path(f).name for f in pair["files"]] == ["l_disparity.png", "l_disparity_color.png"]
 
 
 def test_a_videos_progress_bar_knows_its_length(constant_model, tmp_path):
@@ -195,16 +196,11 @@ def test_a_videos_progress_bar_knows_its_length(constant_model, tmp_path):
     assert "4/4" in done.stderr
 
 
-def test_a_2_by_4000_pair_runs_instead_of_an_internal_error(constant_model, tmp_path):
-    """The row fit's corner copy of a very wide pair rounded to 0 rows: cv2.resize failed, exit 1."""
-    import subprocess
-    import sys
+def test_the_row_fit_of_a_2_by_4000_pair_is_no_internal_error():
+    """The row fit's corner copy of a very wide pair rounded to 0 rows: cv2.resize failed. The estimator now refuses
+    such a shape (beyond 8:1, tests/test_memory.py); the row fit itself still answers: too few tracks, None."""
+    from rresm_infer.alignment import fit_rows
 
     rng = np.random.default_rng(0)
-    for name in ("l.png", "r.png"):
-        cv2.imwrite(str(tmp_path / name), rng.integers(0, 256, (2, 4000, 3), dtype=np.uint8))
-    done = subprocess.run([sys.executable, "-m", "rresm_infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"),
-                           "--model", str(constant_model), "--focal-px", "500", "--baseline-mm", "4",
-                           "-o", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
-    assert "internal error" not in done.stderr and "alignment not verifiable" in done.stderr
+    left, right = (rng.integers(0, 256, (2, 4000, 3), dtype=np.uint8) for _ in range(2))
+    assert fit_rows(left, right) is None

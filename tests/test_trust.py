@@ -261,15 +261,44 @@ def _rectified_case(toy, c, tmp_path, **kw):
 
 
 def test_depth_clipped_by_the_png_is_warned(toy, tmp_path):
+    """Every valid pixel at 424 mm, beyond the PNG's 255.99 mm at mm x 256: the warning says all of them (not a
+    share of every pixel) and names the scale that holds them; --depth-scale writes it, the PNG records it."""
+    from rresm_infer.formats import png_text, read_uint16_png
+    from rresm_infer.writers import depth_png_warning
+
     r, proc = _rectified_case(toy, 5, tmp_path)  # 517.5 * 4.1 / 5 = 424 mm everywhere valid
     n = int(r.valid.sum())
     assert n > 300_000 and np.nanmin(r.depth) == pytest.approx(424.35, abs=0.01)
-    (w,) = [w for w in r.warnings if "depth PNG" in w]
-    assert w.startswith(f"{n} pixels") and "float TIFF" in w
-    line = warned(proc, "depth PNG")
-    assert f"{n} pixels" in line
+    assert not [w for w in r.warnings if "depth PNG" in w]  # the writer's business, at the scale it writes
+    w = depth_png_warning(r.depth)
+    assert w.startswith("all valid pixels lie beyond 255.99 mm") and "float TIFF" in w
+    assert "--depth-scale 128 " in w  # 65535 / 424.35 = 154: the largest power of two below
+    assert warned(proc, "depth PNG").endswith(w)
     png = cv2.imread(str(tmp_path / "left_depth.png"), cv2.IMREAD_UNCHANGED)
     assert not png.any() and np.isfinite(cv2.imread(str(tmp_path / "left_depth.tiff"), -1)).sum() == n
+    assert png_text((tmp_path / "left_depth.png").read_bytes()) == {"scale": "256"}
+
+    out = tmp_path / "scaled"
+    proc = command(SAMPLE / "left.png", SAMPLE / "right.png", "--model", toy(5), "--focal-px", 517.5,
+                   "--baseline-mm", 4.1, "--preset", "full", "--depth-scale", 128, "--json", "-o", out)
+    assert proc.returncode == 0 and "depth PNG" not in proc.stderr, proc.stderr
+    (entry,) = json.loads(proc.stdout)["pairs"]
+    assert entry["depth_png_scale"] == 128 and not [w for w in entry["warnings"] if "depth PNG" in w]
+    path = out / "left_depth.png"
+    assert png_text(path.read_bytes()) == {"scale": "128"}
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(raw[r.valid], np.rint(r.depth[r.valid].astype(np.float64) * 128))
+    np.testing.assert_allclose(read_uint16_png(path)[r.valid], r.depth[r.valid], atol=0.5 / 128)
+
+
+def test_a_partly_clipped_depth_png_says_which_share_of_the_valid_pixels():
+    from rresm_infer.writers import depth_png_warning
+
+    depth = np.full((10, 10), np.nan, np.float32)
+    depth[:4] = 100.0
+    depth[4, :5] = 300.0
+    assert depth_png_warning(depth).startswith("5 of the 45 valid pixels (11.1%) lie beyond 255.99 mm")
+    assert depth_png_warning(depth, 128) is None and depth_png_warning(None) is None
 
 
 @pytest.mark.parametrize("c, fragment", [(1.0, "disparity 1.00 px"), (200.0, "disparity 200.00 px")])

@@ -195,3 +195,51 @@ def test_legend_texts_do_not_overlap(h, w, lo, hi):
     x0, y0, x1, y1 = layout.bar
     top, bottom = pic[y0, (x0 + x1) // 2].astype(int), pic[y1 - 1, (x0 + x1) // 2].astype(int)
     assert top[2] > top[0] and bottom[0] > bottom[2]
+
+
+def _lab(bgr: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(bgr.reshape(-1, 1, 3).astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab).reshape(-1, 3)
+
+
+def test_invalid_black_is_far_from_every_colour_of_the_map():
+    """TURBO's own ends are dark (L* 12 and 24): the map keeps to the part of it that black cannot be mistaken
+    for. Every colour the pictures use, the bar included, is far from the invalid black in RGB and in L*."""
+    from rresm_infer.writers import colorize_disparity, legend_layout, map_colors
+
+    colours = map_colors(np.linspace(0.0, 1.0, 1001)[:, None]).reshape(-1, 3)
+    assert np.linalg.norm(colours.astype(float), axis=1).min() > 150  # RGB distance from (0, 0, 0)
+    assert _lab(colours)[:, 0].min() > 40  # L* of black is 0
+    turbo = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_TURBO).reshape(-1, 3)
+    assert _lab(turbo)[:, 0].min() < 15  # what the whole of TURBO would have given
+    depth = np.tile(np.linspace(30, 80, 100, dtype=np.float32), (60, 1))
+    depth[:, :10] = np.nan
+    for picture, values in ((colorize_depth(depth), depth), (colorize_disparity(2000.0 / depth), depth)):
+        image = picture[:60, :100]
+        assert (image[:, :10] == 0).all()
+        used = image[:, 10:].reshape(-1, 3)
+        assert np.linalg.norm(used.astype(float), axis=1).min() > 150 and _lab(used)[:, 0].min() > 40
+        x0, y0, x1, y1 = legend_layout(60, 100, 0.0, 1.0).bar
+        bar = picture[y0:y1, x0:x1].reshape(-1, 3)
+        assert _lab(bar)[:, 0].min() > 40
+
+
+def test_without_depth_the_disparity_gets_a_colour_picture(red_model, tmp_path):
+    """No geometry: the disparity and confidence PNGs and a colour picture of the disparity (near red, in px)."""
+    from rresm_infer.writers import colorize_disparity
+
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 256, (32, 48, 3), dtype=np.uint8)
+    left[:, :24, 2] = 20  # disparity 7.8 px on the left half (far), 23.5 px on the right (near)
+    left[:, 24:, 2] = 60
+    right = rng.integers(0, 256, (32, 48, 3), dtype=np.uint8)
+    result = DepthEstimator(red_model, preset="full").predict(left, right)
+    assert result.depth is None and result.valid[:, 8:].all()
+    names = sorted(p.name for p in write_outputs(result, tmp_path, "p"))
+    assert names == ["p_disparity.png", "p_disparity_color.png"]
+    picture = cv2.imread(str(tmp_path / "p_disparity_color.png"))
+    expected = colorize_disparity(np.where(result.valid, result.disparity, np.nan))
+    np.testing.assert_array_equal(picture, expected)
+    assert picture.shape[0] > 32 and picture.shape[1] > 48
+    np.testing.assert_array_equal(picture[:32, :48][~result.valid], 0)
+    far, near = picture[:32, 8:24].reshape(-1, 3).astype(int), picture[:32, 24:48].reshape(-1, 3).astype(int)
+    assert (near[:, 2] > near[:, 0]).all() and (far[:, 0] > far[:, 2]).all()  # BGR: near red, far blue

@@ -23,6 +23,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 import math
 import re
 import time
@@ -68,6 +69,8 @@ NAMED_PAIR_STEMS = (("left", "right", "disp_left"), ("stereo_left", "stereo_righ
 SCARED_LEFT, SCARED_RIGHT, SCARED_CALIBRATION = "Left_Image.png", "Right_Image.png", "endoscope_calibration.yaml"
 # The release's 3-D image first; a uint16 PNG of Z x 256 (0 = unknown) is what the SCARED toolkit writes from it.
 SCARED_GT = ("left_depth_map.tiff", "left_depth_map.png")
+# The toolkit's notebooks' copy of a keyframe: left_<N>.png, right_<N>.png, left_depthmap_<N>.png (Z mm x 256).
+TOOLKIT_LEFT = re.compile(r"left_(\d+)\.png")
 # A keyframe's interpolated sequence as the SCARED toolkit extracts it into the keyframe folder
 # (scripts/extract_sequence_dataset.py --depth: left/NNNNNN.png raw frames, depthmap/NNNNNN.png Z in mm x 128 on the
 # raw left grid, 0 unknown), with right/ holding the raw right frames (the lower half of each data/rgb.mp4 frame).
@@ -160,7 +163,8 @@ def find_pairs(data: Path) -> list[PairFiles]:
         raise ImageError(
             "not an evaluation set: expected left/ right/ disparity/, a Middlebury scene (im0.png im1.png "
             "disp0GT.pfm), a pair folder (left right disp_left, or stereo_left stereo_right gt_disparity), SCARED "
-            f"keyframes ({SCARED_LEFT} {SCARED_RIGHT} {SCARED_CALIBRATION} {SCARED_GT[0]}) or SCARED sequences "
+            f"keyframes ({SCARED_LEFT} {SCARED_RIGHT} {SCARED_CALIBRATION} {SCARED_GT[0]}, or left_<N>.png "
+            "right_<N>.png left_depthmap_<N>.png endoscope_calibration*.yaml) or SCARED sequences "
             f"({SEQUENCE_LEFT}/ {SEQUENCE_RIGHT}/ {SEQUENCE_GT}/ per keyframe)",
             data,
         )
@@ -368,8 +372,10 @@ def model_predictor(model: Path, providers: str = "auto", min_network_side: int 
                     preset: str | None = None) -> Predictor:
     """The RRESM model through the runtime's estimator, on already rectified pairs (no calibration): its disparity
     and, where the graph has one, its confidence. ``preset`` None: the estimator's default."""
-    from ..estimator import DepthEstimator  # imported here: SGBM-only use needs no onnxruntime session stack
+    from ..estimator import NO_DEPTH_WARNING, DepthEstimator  # here: SGBM-only use needs no session stack
 
+    # Disparity is what is scored: that the pairs come without depth geometry is no news to the user.
+    _drop_log_lines(logging.getLogger("rresm_infer.estimator"), NO_DEPTH_WARNING)
     estimator = DepthEstimator(model=model, calibration=None, providers=providers, min_network_side=min_network_side,
                                target_disparity=target_disparity, align_rows=align_rows, preset=preset)
 
@@ -378,6 +384,21 @@ def model_predictor(model: Path, providers: str = "auto", min_network_side: int 
         return result.disparity if result.confidence is None else (result.disparity, result.confidence)
 
     return predict
+
+
+class _DropLines(logging.Filter):
+    def __init__(self, text: str) -> None:
+        super().__init__()
+        self.text = text
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return self.text not in record.getMessage()
+
+
+def _drop_log_lines(logger: logging.Logger, text: str) -> None:
+    """Leave out ``logger``'s records that hold ``text``; once per logger and text."""
+    if not any(isinstance(f, _DropLines) and f.text == text for f in logger.filters):
+        logger.addFilter(_DropLines(text))
 
 
 def select_pairs(data: Path, limit: int | None = None) -> list[PairFiles]:
@@ -390,15 +411,14 @@ def select_pairs(data: Path, limit: int | None = None) -> list[PairFiles]:
 
 @dataclass(frozen=True)
 class KeyframeFiles:
-    """Where one SCARED keyframe lives: its folder (images, calibration) and its GT depth file."""
+    """Where one SCARED keyframe lives: its folder, raw pair, calibration and GT depth file."""
 
     name: str
     folder: Path
     gt: Path
-
-    @property
-    def calibration(self) -> Path:
-        return self.folder / SCARED_CALIBRATION
+    left: Path
+    right: Path
+    calibration: Path
 
 
 @dataclass(frozen=True)
@@ -422,22 +442,48 @@ def _unit_name(data: Path, folder: Path) -> str:
     return data.name if folder == data else folder.relative_to(data).as_posix()
 
 
+def _has_keyframe(folder: Path) -> bool:
+    return (folder / SCARED_LEFT).is_file() or any(TOOLKIT_LEFT.fullmatch(p.name) for p in folder.glob("left_*.png"))
+
+
 def _keyframe_folders(data: Path) -> list[Path]:
-    """``data`` itself, or the folders one or two levels below it, that hold a Left_Image.png."""
-    if (data / SCARED_LEFT).is_file():
+    """``data`` itself, or the folders one or two levels below it, that hold a Left_Image.png (or the toolkit's
+    left_<N>.png)."""
+    if _has_keyframe(data):
         return [data]
-    found = {p.parent for pattern in (f"*/{SCARED_LEFT}", f"*/*/{SCARED_LEFT}") for p in data.glob(pattern)}
+    found = {d for pattern in ("*", "*/*") for d in data.glob(pattern) if d.is_dir() and _has_keyframe(d)}
     return sorted(found, key=_natural_key)
 
 
 def _keyframe_files(data: Path, folder: Path) -> KeyframeFiles:
+    if not (folder / SCARED_LEFT).is_file():
+        return _toolkit_keyframe_files(data, folder)
     for needed in (SCARED_RIGHT, SCARED_CALIBRATION):
         if not (folder / needed).is_file():
             raise ImageError(f"SCARED keyframe without {needed}", folder)
     gt = next((folder / g for g in SCARED_GT if (folder / g).is_file()), None)
     if gt is None:
         raise ImageError(f"SCARED keyframe without ground truth ({' or '.join(SCARED_GT)})", folder)
-    return KeyframeFiles(_unit_name(data, folder), folder, gt)
+    return KeyframeFiles(_unit_name(data, folder), folder, gt, folder / SCARED_LEFT, folder / SCARED_RIGHT,
+                         folder / SCARED_CALIBRATION)
+
+
+def _toolkit_keyframe_files(data: Path, folder: Path) -> KeyframeFiles:
+    """A keyframe as the SCARED toolkit's notebooks name it: left_<N>.png, right_<N>.png, left_depthmap_<N>.png and
+    one endoscope_calibration*.yaml."""
+    lefts = sorted(p for p in folder.glob("left_*.png") if TOOLKIT_LEFT.fullmatch(p.name))
+    if len(lefts) > 1:
+        raise ImageError(f"SCARED keyframe folder with {len(lefts)} left_<N>.png images; give one per folder", folder)
+    number = TOOLKIT_LEFT.fullmatch(lefts[0].name).group(1)  # type: ignore[union-attr]
+    right, gt = folder / f"right_{number}.png", folder / f"left_depthmap_{number}.png"
+    calibrations = sorted(folder.glob(f"{Path(SCARED_CALIBRATION).stem}*.yaml"))
+    for path in (right, gt):
+        if not path.is_file():
+            raise ImageError(f"SCARED keyframe without {path.name}", folder)
+    if len(calibrations) != 1:
+        found = "no" if not calibrations else f"{len(calibrations)}"
+        raise ImageError(f"SCARED keyframe with {found} {Path(SCARED_CALIBRATION).stem}*.yaml; it needs one", folder)
+    return KeyframeFiles(_unit_name(data, folder), folder, gt, lefts[0], right, calibrations[0])
 
 
 def find_keyframes(data: Path) -> list[KeyframeFiles]:
@@ -477,7 +523,7 @@ def _raw_pair(left_path: Path, right_path: Path, gt: np.ndarray, gt_path: Path) 
 def load_keyframe(files: KeyframeFiles, png_scale: float = PNG_SCALE) -> KeyframeSample:
     """Read a keyframe's raw pair (BGR uint8) and GT depth, checking that their sizes agree."""
     gt = read_gt_depth(files.gt, png_scale)
-    left, right = _raw_pair(files.folder / SCARED_LEFT, files.folder / SCARED_RIGHT, gt, files.gt)
+    left, right = _raw_pair(files.left, files.right, gt, files.gt)
     return KeyframeSample(files.name, left, right, gt, files.calibration)
 
 
@@ -555,7 +601,7 @@ def find_sequences(data: Path) -> list[SequenceFiles]:
     for folder in _keyframe_folders(data):
         if folder not in sequences:
             kf = _keyframe_files(data, folder)
-            frame = SequenceFrame(Path(SCARED_LEFT).stem, folder / SCARED_LEFT, folder / SCARED_RIGHT, kf.gt, False)
+            frame = SequenceFrame(kf.left.stem, kf.left, kf.right, kf.gt, False)
             sequences[folder] = SequenceFiles(kf.name, kf.calibration, (frame,))
     return [sequences[f] for f in sorted(sequences, key=_natural_key)]
 
@@ -772,7 +818,8 @@ class _EvalCommand(OneLineErrors):
               type=click.FloatRange(min=0, min_open=True),
               help="Disparity sets: GT pixels with disparity >= this (px) are not scored. 192 is the cut-off of the "
                    "STTR and SCARED evaluation scripts; KITTI's and Middlebury's apply none: --max-disparity inf.")
-@click.option("--limit", type=click.IntRange(min=1), default=None, help="Evaluate only the first N pairs (or keyframes).")
+@click.option("--limit", type=click.IntRange(min=1), default=None,
+              help="Evaluate only the first N pairs of each DATA folder (or keyframes).")
 @click.option("--out", "out", type=click.Path(path_type=Path, file_okay=False), default=Path("rresm-eval"),
               show_default=True, help="Folder for per_pair.csv and summary.json.")
 @click.option("--alpha", type=float, default=-1.0, show_default=True, callback=check_alpha,
@@ -844,7 +891,7 @@ def main(data: tuple[Path, ...], model: Path | None, max_disparity: float, limit
         predictors_for = keyframe_predictors(model, provider, alpha, sgbm_config, target_disparity, align_rows, preset)
         run = _run_keyframes(keyframes, predictors_for, png_scales["keyframe"], alpha)
     else:
-        pairs = [p for folder in data for p in select_pairs(folder)][:limit]
+        pairs = [p for folder in data for p in select_pairs(folder, limit)]
         predictors = {"model": model_predictor(model, provider, min_network_side, target_disparity, align_rows,
                                                     preset),
                       **sgbm_predictors(sgbm_config, align_rows)}
