@@ -64,6 +64,7 @@ def check_aspect(width: int, height: int, source: str | Path | None = None) -> N
     """An ImageError naming ``source`` when the image is more elongated than MAX_ASPECT_RATIO."""
     ratio = max(width, height) / max(1, min(width, height))
     if ratio > MAX_ASPECT_RATIO:
+        shown = f"{ratio:.1f}" if ratio < 100 else f"{ratio:.0f}"
         raise ImageError(
-            f"image is {width}x{height}, {ratio:.0f}:1; the network takes at most {MAX_ASPECT_RATIO:g}:1 (its "
+            f"image is {width}x{height}, {shown}:1; the network takes at most {MAX_ASPECT_RATIO:g}:1 (its "
             "memory grows with the square of the longer side): crop or split the pair", source)

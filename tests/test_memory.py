@@ -100,7 +100,8 @@ def test_an_image_beyond_the_aspect_limit_is_one_line(tmp_path, constant_model, 
     left, right = _pair(tmp_path, height, width)
     done = command(left, right, "--model", constant_model, "--focal-px", 500, "--baseline-mm", 4, *extra,
                    "-o", tmp_path / "out")
-    line = refused(done, left, f"image is {width}x{height}")
+    ratio = max(width, height) / min(width, height)
+    line = refused(done, left, f"image is {width}x{height}, {ratio:.0f}:1;")
     assert f"at most {MAX_ASPECT_RATIO:g}:1" in line and "crop or split" in line
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
 
@@ -108,7 +109,7 @@ def test_an_image_beyond_the_aspect_limit_is_one_line(tmp_path, constant_model, 
 def test_the_aspect_limit_is_an_image_error_in_the_api(constant_model):
     est = DepthEstimator(constant_model, focal_px=500.0, baseline_mm=4.0)
     wide = np.zeros((10, 81, 3), np.uint8)
-    with pytest.raises(ImageError, match="image is 81x10, 8:1"):
+    with pytest.raises(ImageError, match=r"image is 81x10, 8\.1:1; the network takes at most 8:1"):
         est.predict(wide, wide)
     fits = np.random.default_rng(0).integers(0, 256, (10, 80, 3), dtype=np.uint8)
     assert est.predict(fits, fits).disparity.shape == (10, 80)  # 8:1 itself runs
