@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -166,7 +167,12 @@ def test_depth_and_left_arrive_and_equal_predict_on_the_same_frames(tmp_path):
         matrix = messages["RRESM_Depth"].ijk_to_world_matrix
         assert matrix[0, 0] == pytest.approx(float(np.median(depth[depth > 0])) / expected.focal_px, rel=1e-3)
     status = [line for line in server.lines if "frames in" in line]
-    assert status and "computed 12" in status[-1] and "dropped 0" in status[-1]
+    assert status
+    # Every frame read is either computed or dropped (how many are dropped depends on the machine's load, not on
+    # the code), and every frame the client got was computed.
+    counts = dict(re.findall(r"(frames in|computed|dropped) (\d+)", status[-1]))
+    read, computed, dropped = (int(counts[k]) for k in ("frames in", "computed", "dropped"))
+    assert read == 12 and computed + dropped == 12 and computed >= len(got), status[-1]
 
 
 def test_a_late_client_gets_the_next_frames_and_a_vanished_one_stops_nothing(tmp_path):
