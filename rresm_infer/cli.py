@@ -334,15 +334,19 @@ def estimator_options(command):
     return command
 
 
+def check_speed_options(preset: str | None, latency_ms: float | None, scale: float | None) -> None:
+    speed = [name for name, value in (("--preset", preset), ("--latency-ms", latency_ms), ("--scale", scale))
+             if value is not None]
+    if len(speed) > 1:
+        raise click.UsageError(f"give one of --preset, --latency-ms and --scale, not {' and '.join(speed)}")
+
+
 def build_estimator(calib, model, provider, alpha, preset, latency_ms, scale, no_align_rows, min_confidence,
                     min_network_side, target_disparity, no_range_check, **more):
     """The DepthEstimator the options ask for (``more``: the command's own estimator arguments)."""
     from .estimator import DEFAULT_MIN_CONFIDENCE, DepthEstimator
 
-    speed = [name for name, value in (("--preset", preset), ("--latency-ms", latency_ms), ("--scale", scale))
-             if value is not None]
-    if len(speed) > 1:
-        raise click.UsageError(f"give one of --preset, --latency-ms and --scale, not {' and '.join(speed)}")
+    check_speed_options(preset, latency_ms, scale)
     return DepthEstimator(
         model=model, calibration=calib, providers=provider, alpha=alpha, preset=preset, latency_ms=latency_ms,
         scale=scale, align_rows=not no_align_rows,
@@ -385,8 +389,18 @@ def quiet_sdk_log() -> None:
 @click.option("--max-pixels", type=int, default=DEFAULT_MAX_PIXELS, show_default=True,
               callback=check_max_pixels_option,
               help="Largest image (width x height, per view) accepted; the network needs ~1.3 KB of memory a pixel.")
+@click.option("--ray", "use_ray", is_flag=True,
+              help="Run the pairs on a local Ray started for the job, in parallel workers; a re-run of the same job "
+                   "resumes it (pip install 'rresm-infer[ray]'; docs/ray.md).")
+@click.option("--ray-address", metavar="ADDRESS",
+              help="Like --ray, on the existing Ray cluster at ADDRESS (e.g. ray://head:10001, or auto).")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Ray workers, each with its own model.  [default: the CPUs / --threads-per-worker]")
+@click.option("--threads-per-worker", type=click.IntRange(min=1), default=None, metavar="T",
+              help="The network's threads in each Ray worker, or in the one serial run.  [default: 1 on Ray; "
+                   "onnxruntime's own choice in a serial run]")
 def main(left, right, output, focal_px, baseline_mm, doffs_px, as_json, save_rectified, ply, no_alignment_check,
-         stacked, depth_scale, max_pixels, **estimator) -> None:
+         stacked, depth_scale, max_pixels, use_ray, ray_address, workers, threads_per_worker, **estimator) -> None:
     """Depth in millimetres from a stereo endoscope pair: LEFT RIGHT images, folders of images, or videos.
 
     Folders pair by file name: the same names on both sides, or names that differ only by a left/right word
@@ -402,42 +416,60 @@ def main(left, right, output, focal_px, baseline_mm, doffs_px, as_json, save_rec
         raise click.UsageError("--doffs-px needs --focal-px and --baseline-mm")
     if estimator["calib"] is not None and focal_px is not None:
         raise click.UsageError("--focal-px/--baseline-mm are for rectified inputs; they conflict with --calib")
+    check_speed_options(estimator["preset"], estimator["latency_ms"], estimator["scale"])
+    on_ray = use_ray or ray_address is not None
+    if workers is not None and not on_ray:
+        raise click.UsageError("--workers needs --ray or --ray-address")
     total, pairs, skipped = collect_pairs(left, right, stacked)
     for path, why in skipped:  # on stderr even with --json: a log shows what a run left out
         click.echo(f"{PROG}: warning: skipped {path}: {why}", err=True)
-    estimator = build_estimator(**estimator, focal_px=focal_px, baseline_mm=baseline_mm, doffs_px=doffs_px,
-                                alignment_check=not no_alignment_check, max_pixels=max_pixels)
+    # A video's frames share cameras and calibration: its first frame's row fit serves every later frame.
+    from_video = stacked is not None or is_video(left)
+    options = dict(estimator, focal_px=focal_px, baseline_mm=baseline_mm, doffs_px=doffs_px,
+                   alignment_check=not no_alignment_check, max_pixels=max_pixels)
+    if on_ray:
+        from .ray_batch import run_on_ray
+
+        run_on_ray(pairs, total, options, output=output, address=ray_address, workers=workers,
+                   threads=threads_per_worker or 1, save_rectified=save_rectified, ply=ply, depth_scale=depth_scale,
+                   stacked=stacked, from_video=from_video, skipped=skipped, as_json=as_json)
+        return
+    estimator = build_estimator(**options, intra_op_threads=threads_per_worker)
     report = []
     progress = tqdm(pairs, total=total, unit="pair", file=sys.stderr, disable=as_json or total == 1)
-    # A video's frames share cameras and calibration: its first frame's row fit serves every later frame.
     video_rows = None
-    from_video = stacked is not None or is_video(left)
     for stem, l, r, l_name, r_name in progress:
         result = estimator.predict(l, r, rows=video_rows)
         if from_video and video_rows is None:
             video_rows = result.rows
         written = write_outputs(result, output, stem, save_rectified=save_rectified, ply=ply, depth_scale=depth_scale)
-        entry = {"left": l_name, "right": r_name, "files": [absolute(p) for p in written],
-                 **summary(result, depth_scale)}
-        report.append(entry)
-        if not as_json:
-            for w in entry["warnings"]:
-                progress.write(f"{PROG}: warning: {stem}: {w}", file=sys.stderr)
-            stats = entry["depth_mm"]
-            depth_text = (f"median depth {stats['median']:.1f} mm, {stats['valid_fraction']:.0%} valid"
-                          if stats["median"] is not None else "no depth")
-            progress.write(f"{stem}: {depth_text}; {len(written)} files in {output}", file=sys.stdout)
+        report.append(report_pair(progress, stem, l_name, r_name, written, summary(result, depth_scale), output,
+                                  as_json))
     if as_json:
-        doc = {
-            "output": absolute(output),
-            "model": absolute(estimator.model_path),
-            "providers": list(estimator.providers),
-            "pairs": report,
+        click.echo(json.dumps(job_summary(output, estimator.model_path, estimator.providers, report, skipped),
+                              indent=2, allow_nan=False))
+
+
+def report_pair(progress, stem: str, l_name: str, r_name: str, written: list[Path], stats: dict, output: Path,
+                as_json: bool) -> dict:
+    """One pair's entry of --json; without --json its warnings and one line about it are printed."""
+    entry = {"left": l_name, "right": r_name, "files": [absolute(p) for p in written], **stats}
+    if not as_json:
+        for w in stats["warnings"]:
+            progress.write(f"{PROG}: warning: {stem}: {w}", file=sys.stderr)
+        depth = entry["depth_mm"]
+        depth_text = (f"median depth {depth['median']:.1f} mm, {depth['valid_fraction']:.0%} valid"
+                      if depth["median"] is not None else "no depth")
+        progress.write(f"{stem}: {depth_text}; {len(written)} files in {output}", file=sys.stdout)
+    return entry
+
+
+def job_summary(output: Path, model: Path, providers, report: list[dict], skipped: list[tuple[Path, str]]) -> dict:
+    """The --json document's common part: ``skipped`` holds the folder entries left out and why."""
+    return {"output": absolute(output), "model": absolute(model), "providers": list(providers), "pairs": report,
             # The folder resolved, not the link itself: a looping link has nothing to resolve to.
             "skipped": [{"path": str(Path(absolute(path.parent)) / path.name), "reason": why}
-                        for path, why in skipped],
-        }
-        click.echo(json.dumps(doc, indent=2, allow_nan=False))
+                        for path, why in skipped]}
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ the colour picture, ``<stem>_disparity_color.png``.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from pathlib import Path
 
 import cv2
@@ -229,8 +230,14 @@ def write_outputs(
     depth_scale: float = PNG_SCALE,
 ) -> list[Path]:
     """Write one pair's files into ``out_dir`` (created if needed); returns the paths, in writing order."""
+    return write_files(encode_outputs(result, stem, save_rectified=save_rectified, ply=ply, depth_scale=depth_scale),
+                       out_dir)
+
+
+def write_files(files: Mapping[str, bytes], out_dir: str | Path) -> list[Path]:
+    """Write one pair's encoded files (:func:`encode_outputs`, perhaps made in another process) into ``out_dir``,
+    all or nothing; returns the paths, in the given order."""
     out_dir = Path(out_dir)
-    files = encode_outputs(result, stem, save_rectified=save_rectified, ply=ply, depth_scale=depth_scale)
     check_output_folder(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     return write_all_or_nothing({out_dir / name: data for name, data in files.items()})
