@@ -69,9 +69,6 @@ class PairWorker:
     def ready(self) -> str | None:
         return self.error
 
-    def pid(self) -> int:
-        return os.getpid()
-
     def run(self, stem: str, left: Any, right: Any, rows: Any) -> dict:
         try:
             result = self.estimator.predict(left, right, rows=rows)
@@ -356,9 +353,9 @@ def run_on_ray(pairs: Iterable[tuple], total: int | None, options: dict, *, outp
                "complete_before": counts["complete_before"], "failed": failed}
         click.echo(json.dumps(doc, indent=2, allow_nan=False))
     else:
-        click.echo(f"{counts['written']} pairs written, {len(counts['complete_before'])} complete before, "
-                   f"{len(failed)} failed; {rate or 0:.2f} pairs/s on {counts['workers']} workers after a "
-                   f"{counts['start_s']:.1f} s start")
+        click.echo(f"{counts['written']} written, {len(counts['complete_before'])} complete before, {len(failed)} "
+                   f"failed; {rate or 0:.2f} pairs/s after a {counts['start_s']:.1f} s start ({counts['workers']} "
+                   f"workers x {threads} threads)")
     if failed:
-        raise RayError(f"{len(failed)} pairs failed (named above); a re-run with the same options does only the "
-                       "missing ones", output)
+        raise RayError(f"{len(failed)} of {len(failed) + counts['written']} pairs failed (named above); a re-run with "
+                       "the same options does only the missing ones", output)

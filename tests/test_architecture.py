@@ -21,9 +21,9 @@ REPO = Path(__file__).resolve().parents[1]
 PACKAGE = REPO / "rresm_infer"
 
 RUNTIME_MODULES = {"__init__", "__main__", "alignment", "calibration", "calibration_formats", "cascade", "cli", "depth",
-                   "edge_snap", "errors", "estimator", "field_stop", "formats", "igtl", "images", "live", "memory",
-                   "openvino_session", "padding", "photometric", "range_check", "rectification", "session", "stream",
-                   "writers"}
+                   "edge_snap", "errors", "estimator", "field_stop", "formats", "igtl", "images", "live", "manifest",
+                   "memory", "openvino_session", "padding", "photometric", "range_check", "ray_batch", "rectification",
+                   "session", "stream", "writers"}
 
 # What each layer may not import. "onnx" is the package itself, not onnxruntime.
 FORBIDDEN = {

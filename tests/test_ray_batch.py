@@ -103,21 +103,53 @@ def wait_for_entries(folder: Path, count: int, proc: subprocess.Popen) -> None:
         time.sleep(0.05)
 
 
-def ray_processes(driver_pid: int) -> list:
-    """The driver's local Ray: every process below it (GCS, raylet, workers), psutil objects."""
-    import psutil
+def _stat(pid: int) -> tuple[str, int] | None:
+    """(state, parent pid) of a process from /proc, or None once it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    except OSError:
+        return None
+    return fields[0], int(fields[1])
 
-    return psutil.Process(driver_pid).children(recursive=True)
+
+def ray_processes(driver_pid: int) -> list[int]:
+    """The driver's local Ray: the pids of every process below it (GCS, raylet, workers)."""
+    parents = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and (stat := _stat(int(entry.name))) is not None:
+            parents[int(entry.name)] = stat[1]
+    found, frontier = [], [driver_pid]
+    while frontier:
+        children = [pid for pid, parent in parents.items() if parent in frontier]
+        found += children
+        frontier = children
+    return found
 
 
-def pair_workers(driver_pid: int) -> list:
+def alive(pid: int) -> bool:
+    stat = _stat(pid)
+    return stat is not None and stat[0] != "Z"
+
+
+def pair_workers(driver_pid: int) -> list[int]:
+    """The pids of the job's actors: Ray names an actor's process after its class (ray::PairWorker, .run)."""
     workers = []
-    for p in ray_processes(driver_pid):
+    for pid in ray_processes(driver_pid):
         try:
-            if p.cmdline() and p.cmdline()[0].startswith("ray::PairWorker"):
-                workers.append(p)
-        except Exception:  # a process that ended meanwhile
+            name = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0]
+        except OSError:  # ended meanwhile
             continue
+        if name.startswith(b"ray::PairWorker") and alive(pid):
+            workers.append(pid)
+    return workers
+
+
+def two_pair_workers(proc: subprocess.Popen) -> list[int]:
+    deadline = time.monotonic() + RUN_TIMEOUT_S
+    while len(workers := pair_workers(proc.pid)) != 2:
+        assert proc.poll() is None, "the job ended before its worker could be killed"
+        assert time.monotonic() < deadline, workers
+        time.sleep(0.05)
     return workers
 
 
@@ -142,7 +174,7 @@ def test_ray_writes_the_serial_files_and_names_a_failed_pair(pairs, serial, tmp_
     lines = done.stderr.splitlines()
     assert len(lines) == 2, done.stderr  # no Ray start-up or shutdown chatter
     assert lines[0].startswith("rresm-infer: error: p20: ") and "p20.png" in lines[0]
-    assert lines[1].startswith("rresm-infer: error: ") and "1 pairs failed" in lines[1]
+    assert lines[1].startswith("rresm-infer: error: ") and "1 of 21 pairs failed" in lines[1]
     doc = json.loads(done.stdout)
     assert len(doc["pairs"]) == PAIRS and doc["complete_before"] == []
     assert [f["left"] for f in doc["failed"]] == [str(mixed / "left" / "p20.png")]
@@ -170,18 +202,18 @@ def test_a_worker_killed_mid_run_has_its_pairs_retried(pairs, serial, tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     killed = []
     try:
-        for after in (3, 8):  # one worker, then one again (perhaps the restarted one)
+        # Both workers at once (every pair in flight is lost), then one of the two restarted ones.
+        for after, victims in ((3, slice(0, 2)), (6, slice(0, 1))):
             wait_for_entries(out, after, proc)
-            workers = pair_workers(proc.pid)
-            assert len(workers) == 2, [w.cmdline() for w in workers]
-            os.kill(workers[0].pid, signal.SIGKILL)
-            killed.append(workers[0])
+            for pid in two_pair_workers(proc)[victims]:
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
         stdout, stderr = proc.communicate(timeout=RUN_TIMEOUT_S)
     finally:
         proc.kill()
     assert proc.returncode == 0, stderr
-    assert all(not w.is_running() for w in killed)
-    assert stdout.splitlines()[-1].startswith(f"{PAIRS} pairs written, 0 complete before, 0 failed")
+    assert not any(alive(w) for w in killed)
+    assert stdout.splitlines()[-1].startswith(f"{PAIRS} written, 0 complete before, 0 failed")
     assert len([line for line in stdout.splitlines() if "files in" in line]) == PAIRS
     assert all(line.startswith("rresm-infer: warning: ") for line in progress_lines(stderr)), stderr
     assert f"{PAIRS}/{PAIRS}" in stderr  # the progress bar got to the end
@@ -205,7 +237,7 @@ def test_a_stopped_job_resumed_writes_only_the_missing_pairs(pairs, serial, tmp_
                                    "partial pair or temporary is left"]
     assert stdout == ""
     deadline = time.monotonic() + 30
-    while any(p.is_running() and p.status() != "zombie" for p in below):
+    while any(alive(p) for p in below):
         assert time.monotonic() < deadline, "the job's Ray outlived it"
         time.sleep(0.2)
     before = {e["stem"]: e for e in manifest_entries(out)}
@@ -246,7 +278,64 @@ def test_without_ray_the_command_names_the_extra(pairs, tmp_path):
     assert not out.exists() or not any(out.iterdir())
 
 
+def test_the_command_and_its_ray_module_import_no_ray_until_asked():
+    code = "import sys, rresm_infer.cli, rresm_infer.ray_batch; print(sorted(m for m in sys.modules if m == 'ray'))"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]"
+
+
 def test_workers_without_ray_is_a_usage_error(pairs, tmp_path):
     done = run(pairs / "left", pairs / "right", *GEOMETRY, "--workers", "2", "-o", tmp_path / "out")
     assert done.returncode == 2
     assert done.stderr.splitlines() == ["rresm-infer: error: --workers needs --ray or --ray-address"]
+
+
+def _record(manifest, stem: str, contents: dict[str, bytes]) -> None:
+    for name, data in contents.items():
+        (manifest.path.parent / name).write_bytes(data)
+    manifest.record(stem, f"/in/left/{stem}.png", f"/in/right/{stem}.png", contents)
+
+
+def test_a_pair_is_complete_only_while_its_files_are_as_recorded(tmp_path):
+    from rresm_infer.manifest import Manifest
+
+    settings = {"preset": "fast", "sizes": (1, 2)}
+    _record(Manifest(tmp_path, settings), "a", {"a_depth.png": b"depth", "a_disparity.png": b"disp"})
+    reopened = Manifest(tmp_path, settings)
+    assert reopened.is_complete("a", "/in/left/a.png", "/in/right/a.png")
+    assert not reopened.is_complete("a", "/in/left/other.png", "/in/right/a.png")  # other inputs, same stem
+    assert not reopened.is_complete("b", "/in/left/b.png", "/in/right/b.png")
+    (tmp_path / "a_disparity.png").write_bytes(b"dis!")  # same size, other content: the sha256 tells
+    assert not Manifest(tmp_path, settings).is_complete("a", "/in/left/a.png", "/in/right/a.png")
+    (tmp_path / "a_disparity.png").unlink()
+    assert not Manifest(tmp_path, settings).is_complete("a", "/in/left/a.png", "/in/right/a.png")
+
+
+def test_a_manifest_line_cut_short_is_ignored_and_the_next_one_stands_alone(tmp_path):
+    from rresm_infer.manifest import Manifest
+
+    manifest = Manifest(tmp_path, {"preset": "fast"})
+    _record(manifest, "a", {"a_depth.png": b"1"})
+    _record(manifest, "b", {"b_depth.png": b"22"})
+    path = tmp_path / MANIFEST_NAME
+    path.write_bytes(path.read_bytes()[:-20])  # a crash in the middle of b's line
+    resumed = Manifest(tmp_path, {"preset": "fast"})
+    assert sorted(resumed.pairs) == ["a"]
+    _record(resumed, "b", {"b_depth.png": b"22"})
+    again = Manifest(tmp_path, {"preset": "fast"})
+    assert all(again.is_complete(s, f"/in/left/{s}.png", f"/in/right/{s}.png") for s in ("a", "b"))
+    assert len(path.read_text().splitlines()) == 4  # settings, a, the cut line, b
+
+
+def test_a_manifest_of_other_settings_or_none_at_all_is_refused(tmp_path):
+    from rresm_infer.errors import RRESMError
+    from rresm_infer.manifest import Manifest
+
+    _record(Manifest(tmp_path, {"preset": "fast", "ply": False}), "a", {"a_depth.png": b"1"})
+    with pytest.raises(RRESMError, match=r"rresm_manifest.jsonl: was written by a job with other settings \(ply: "
+                                         r"False there, True now\)"):
+        Manifest(tmp_path, {"preset": "fast", "ply": True})
+    (tmp_path / MANIFEST_NAME).write_text("a_depth.png\n")
+    with pytest.raises(RRESMError, match="is not an rresm-infer manifest"):
+        Manifest(tmp_path, {"preset": "fast", "ply": False})
