@@ -132,15 +132,17 @@ def ray_started(ray: Any, address: str | None, cpus: int, gpus: int | None, stop
                                    configure_logging=True)
     if address is None:
         options.update(num_cpus=cpus, num_gpus=gpus)
-    else:
-        check_reachable(address)
     try:
+        if address is not None:
+            check_reachable(address)
         try:
             with c_stderr_captured():
                 ray.init(address=address, **options)
         except SystemExit:  # Ray's SIGTERM handler during its start-up
+            quiet_shutdown(ray)
             raise Stopped(signal.SIGTERM) from None
         except Exception as e:  # ConnectionError, RuntimeError, ValueError ... for a cluster Ray cannot reach
+            quiet_shutdown(ray)  # whatever of a local Ray had started
             where = f"Ray at {address}" if address else "a local Ray"
             detail = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise RayError(f"cannot start {where}: {detail}") from None
@@ -150,11 +152,15 @@ def ray_started(ray: Any, address: str | None, cpus: int, gpus: int | None, stop
             stop.check()
             yield
         finally:
-            with c_stderr_captured():
-                ray.shutdown()
+            quiet_shutdown(ray)
     finally:
         for s, handler in handlers.items():
             signal.signal(s, handler)
+
+
+def quiet_shutdown(ray: Any) -> None:
+    with c_stderr_captured():
+        ray.shutdown()
 
 
 def start_actors(ray: Any, workers: int, threads: int, gpus_each: int, estimator: dict, save_rectified: bool,
@@ -258,6 +264,7 @@ def run_batch(pairs: Iterable[tuple], *, output: Path, manifest: Manifest, addre
 
         rows = None
         for i, pair in enumerate(pairs):
+            stop.check()  # also while a long run of complete pairs is skipped
             stem, _, _, l_name, r_name = pair
             complete = manifest.is_complete(stem, l_name, r_name)
             if complete:

@@ -285,6 +285,21 @@ def test_the_command_and_its_ray_module_import_no_ray_until_asked():
     assert done.stdout.strip() == "[]"
 
 
+@needs_ray
+def test_an_address_nothing_listens_on_is_one_line_at_once(pairs, tmp_path):
+    import socket
+
+    with socket.socket() as s:  # a port that was free a moment ago, and is closed again
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    start = time.monotonic()
+    done = run(pairs / "left", pairs / "right", *GEOMETRY, "--ray-address", f"127.0.0.1:{port}", "-o", tmp_path)
+    assert done.returncode == 2
+    assert done.stderr.splitlines() == [f"rresm-infer: error: cannot reach Ray at 127.0.0.1:{port} (Connection "
+                                        "refused); is the cluster's head running there?"]
+    assert time.monotonic() - start < 60  # Ray itself would retry for minutes
+
+
 def test_workers_without_ray_is_a_usage_error(pairs, tmp_path):
     done = run(pairs / "left", pairs / "right", *GEOMETRY, "--workers", "2", "-o", tmp_path / "out")
     assert done.returncode == 2
