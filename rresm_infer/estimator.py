@@ -35,7 +35,8 @@ from .padding import (MAX_DISPARITY_ENLARGEMENT, MAX_UPSCALE, disparity_enlargem
                       padding_for, resize_disparity, resize_image, unpad)
 from .range_check import beyond_range, beyond_range_warning, probe_size, range_symptom
 from .rectification import MAX_CACHED_RECTIFIERS, StereoRectifier
-from .session import default_model_path, int_metadata, open_session
+from .network import int_metadata
+from .session import default_model_path, open_session
 
 log = logging.getLogger(__name__)
 

@@ -27,8 +27,8 @@ import numpy as np
 
 from .errors import InferenceError, ModelError, ProviderError
 from .formats import c_stderr_captured
-from .session import (CONFIDENCE_NAME, INPUT_NAMES, MAX_PAD_MULTIPLE, OUTPUT_NAME, NetworkOutput, NetworkSession,
-                      _check_file, _first_line, check_metadata, check_pair, checked_output, int_metadata)
+from .network import (CONFIDENCE_NAME, INPUT_NAMES, MAX_PAD_MULTIPLE, OUTPUT_NAME, NetworkOutput, NetworkSession,
+                      check_metadata, check_model_file, check_pair, checked_output, first_line, int_metadata)
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +55,7 @@ def openvino_reason(e: BaseException) -> str:
     (``Exception from src/inference/src/cpp/core.cpp:84:`` alone says nothing)."""
     lines = [" ".join(line.split()) for line in str(e).splitlines()]
     useful = [line.rstrip(":") for line in lines if line and not _OPENVINO_WHERE.match(line)]
-    return "; ".join(useful)[:300] if useful else _first_line(e)
+    return "; ".join(useful)[:300] if useful else first_line(e)
 
 
 class OpenVINOSession(NetworkSession):
@@ -68,7 +68,7 @@ class OpenVINOSession(NetworkSession):
 
     def __init__(self, path: str | Path, precision: str = "f32", threads: int | None = None) -> None:
         self.path = Path(path)
-        _check_file(self.path)
+        check_model_file(self.path)
         if precision not in PRECISIONS:
             raise ProviderError(f"unknown OpenVINO precision {precision!r}; use {' or '.join(PRECISIONS)}")
         ov = _openvino()

@@ -1,9 +1,5 @@
-"""An onnxruntime session for an RRESM stereo graph, with the graph contract checked on load.
-
-Contract: inputs ``left`` and ``right`` float32 [N, 3, H, W] RGB in [0, 1], output ``disparity`` float32
-[N, 1, H, W] in pixels (left view) and, in graphs exported since the confidence map, ``confidence`` float32
-[N, 1, H, W] in [0, 1] (metadata ``confidence_definition`` says what it is; older graphs without it still load,
-and give None); H and W multiples of metadata ``pad_multiple``.
+"""An onnxruntime session for an RRESM stereo graph, with the graph contract (``network.py``) checked on load; the
+shipped model's files and card; and ``open_session``, which picks this runtime or OpenVINO's (``openvino_session``).
 """
 from __future__ import annotations
 
@@ -20,8 +16,9 @@ from typing import Mapping, NamedTuple
 import numpy as np
 
 from .errors import InferenceError, ModelError, ProviderError
-from .formats import c_stderr_captured, library_said, require_regular_file
-from .memory import check_fits_in_memory
+from .formats import c_stderr_captured, library_said
+from .network import (CONFIDENCE_NAME, INPUT_NAMES, MAX_PAD_MULTIPLE, OUTPUT_NAME, NetworkOutput, NetworkSession,
+                      check_metadata, check_model_file, check_pair, checked_output, first_line, int_metadata)
 
 log = logging.getLogger(__name__)
 # onnxruntime prints its own coloured warnings and errors on stderr unasked, even on import (its telemetry's "Failed
@@ -35,9 +32,6 @@ if library_said("".join(_said_on_import)):
 _ORT_LOG_SEVERITY = 4
 ort.set_default_logger_severity(_ORT_LOG_SEVERITY)
 
-INPUT_NAMES = ("left", "right")
-OUTPUT_NAME = "disparity"
-CONFIDENCE_NAME = "confidence"  # optional second output
 _PROVIDER_ALIASES = {
     "cpu": "CPUExecutionProvider",
     "cuda": "CUDAExecutionProvider",
@@ -52,19 +46,7 @@ _CUDA_DEVICE_PROVIDERS = (_CUDA, _TRT)
 # TensorRT engines are keyed by model, GPU and TensorRT version inside the folder, so one per-user folder serves all
 # models; building a 1280x1024 engine takes minutes, loading a cached one seconds.
 DEFAULT_TRT_ENGINE_CACHE_PATH = Path("~/.cache/rresm_infer/trt")
-_ONNX_MAGIC_MIN_BYTES = 16
-# A graph's padding multiple above this is no RRESM graph (the shipped one pads to 32): 100000 would pad every
-# frame to 100000 x 100000, a 112 GiB input.
-MAX_PAD_MULTIPLE = 256
 ProviderSpec = str | tuple[str, Mapping[str, object]]
-
-
-class NetworkOutput(NamedTuple):
-    """One run's maps: disparity N x 1 x H x W float32 px; confidence the same shape in [0, 1], or None for a
-    graph without that output."""
-
-    disparity: np.ndarray
-    confidence: np.ndarray | None
 
 
 class ProviderPlan(NamedTuple):
@@ -155,36 +137,6 @@ def resolve_providers(
     return ProviderPlan(names, options, required)
 
 
-class NetworkSession:
-    """What a session of either runtime offers the estimator: the graph's metadata (``model_name``,
-    ``model_version``, ...), ``run_outputs`` (each runtime's own) and ``run`` and ``warmup`` in its terms."""
-
-    metadata: Mapping[str, str]
-
-    @property
-    def model_name(self) -> str | None:
-        return self.metadata.get("model_name")
-
-    @property
-    def model_version(self) -> str | None:
-        return self.metadata.get("model_version")
-
-    def run_outputs(self, left: np.ndarray, right: np.ndarray) -> NetworkOutput:
-        """N x 3 x H x W float32 RGB [0, 1] pair -> the disparity and (where the graph has it) the confidence."""
-        raise NotImplementedError
-
-    def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """N x 3 x H x W float32 RGB [0, 1] pair -> N x 1 x H x W float32 disparity."""
-        return self.run_outputs(left, right).disparity
-
-    def warmup(self, height: int, width: int) -> None:
-        """One run at this (padded) network size, so the first real frame does not pay for allocation, cuDNN's
-        algorithm search, a TensorRT engine build or OpenVINO's compilation at that shape. Without it the first
-        ``run`` pays instead."""
-        zeros = np.zeros((1, 3, height, width), dtype=np.float32)
-        self.run(zeros, zeros)
-
-
 class StereoSession(NetworkSession):
     """Loads and checks an RRESM ONNX graph; ``run`` is safe to call from many threads at once.
 
@@ -205,7 +157,7 @@ class StereoSession(NetworkSession):
         io_binding: bool | None = None,
     ) -> None:
         self.path = Path(path)
-        _check_file(self.path)
+        check_model_file(self.path)
         plan = resolve_providers(
             providers, trt_fp16_enable=trt_fp16_enable, trt_engine_cache_path=trt_engine_cache_path
         )
@@ -260,11 +212,11 @@ class StereoSession(NetworkSession):
             else:
                 accelerators = ", ".join(p for p in plan.providers if p != _CPU)
                 if plan.required is not None:
-                    raise ProviderError(f"{accelerators} could not start ({_first_line(error)})", self.path)
+                    raise ProviderError(f"{accelerators} could not start ({first_line(error)})", self.path)
                 log.warning("%s: %s could not start (%s); running on CPU", self.path, accelerators,
-                            _first_line(error))
+                            first_line(error))
                 return session
-        raise ModelError(f"onnxruntime cannot load the model ({_first_line(error)})", self.path) from None
+        raise ModelError(f"onnxruntime cannot load the model ({first_line(error)})", self.path) from None
 
     def _check_contract(self) -> None:
         inputs = {i.name: i for i in self._session.get_inputs()}
@@ -326,63 +278,6 @@ def open_session(
     return StereoSession(path, providers, intra_op_threads, **onnxruntime_options)
 
 
-def checked_output(maps: Sequence[np.ndarray], shape: tuple[int, ...], path: Path | None = None) -> NetworkOutput:
-    """A run's [disparity] or [disparity, confidence] as float32 N x 1 x H x W for an N x 3 x H x W input, or an
-    InferenceError naming the model."""
-    expected = (shape[0], 1, shape[2], shape[3])
-    for name, m in zip((OUTPUT_NAME, CONFIDENCE_NAME), maps):
-        if m.shape != expected:
-            raise InferenceError(f"model returned {name} of shape {m.shape}, expected {expected}", path)
-    disparity = maps[0].astype(np.float32, copy=False)
-    return NetworkOutput(disparity, maps[1].astype(np.float32, copy=False) if len(maps) > 1 else None)
-
-
-def check_pair(left: np.ndarray, right: np.ndarray, pad_multiple: int, max_disparity: int,
-               path: Path | None = None) -> None:
-    """A network input pair as the graph contract wants it and that fits in memory, or an InferenceError."""
-    for name, x in (("left", left), ("right", right)):
-        if x.dtype != np.float32 or x.ndim != 4 or x.shape[1] != 3:
-            raise InferenceError(f"{name} must be float32 N x 3 x H x W, got {x.dtype} {x.shape}")
-        if x.shape[2] % pad_multiple or x.shape[3] % pad_multiple:
-            raise InferenceError(f"{name} H and W must be multiples of {pad_multiple}, got {x.shape}")
-    if left.shape != right.shape:
-        raise InferenceError(f"left {left.shape} and right {right.shape} differ")
-    check_fits_in_memory(left.shape[2], left.shape[3], max_disparity, path, batch=left.shape[0])
-
-
-def int_metadata(metadata: Mapping[str, str], key: str, path: Path, maximum: int | None = None) -> int:
-    """A positive integer (at most ``maximum``) from the graph's metadata, or a ModelError naming the file."""
-    raw = metadata.get(key)
-    if raw is None:
-        raise ModelError(f"metadata {key} is missing", path)
-    try:
-        value = int(raw) if len(raw) <= 20 else None
-    except ValueError:
-        value = None
-    if value is None:
-        raise ModelError(f"metadata {key} must be an integer, got {raw[:40]!r}", path) from None
-    if value < 1:
-        raise ModelError(f"metadata {key} must be positive, got {value}", path)
-    if maximum is not None and value > maximum:
-        raise ModelError(f"metadata {key} is {value}, more than any RRESM graph uses ({maximum})", path)
-    return value
-
-
-def check_metadata(metadata: Mapping[str, str], path: Path) -> None:
-    """The input convention the graph declares must be the one this runtime feeds."""
-    for key, expected in (("input_color_order", "RGB"), ("input_range", "0..1")):
-        value = metadata.get(key)
-        if value is not None and value != expected:
-            raise ModelError(f"metadata {key} is {value!r}; this runtime feeds {expected!r}", path)
-
-
-def _check_file(path: Path) -> None:
-    """A regular file of a plausible size: a directory, FIFO or /dev/zero is named as what it is."""
-    size = require_regular_file(path, ModelError, "model").st_size
-    if size < _ONNX_MAGIC_MIN_BYTES:
-        raise ModelError(f"model file is empty or truncated ({size} bytes)", path)
-
-
 def _check_arg(arg: ort.NodeArg, channels: int, path: Path) -> None:
     if arg.type != "tensor(float)":
         raise ModelError(f"{arg.name} must be a float32 tensor, got {arg.type}", path)
@@ -401,14 +296,9 @@ def _run_failure(e: BaseException) -> str:
     """Why a run failed, in words: out of memory said as such, anything else as onnxruntime's first line."""
     found = _ALLOCATION_FAILURE.search(str(e))
     if found is None:
-        return f"onnxruntime run failed ({_first_line(e)})"
+        return f"onnxruntime run failed ({first_line(e)})"
     return (f"out of memory: the network could not allocate {int(found.group(1)) / 2**30:.2f} GiB more; use a "
             "smaller image or a faster preset")
-
-
-def _first_line(e: BaseException) -> str:
-    text = str(e).strip()
-    return text.splitlines()[0] if text else type(e).__name__
 
 
 DEFAULT_MODEL_FILE = "rresm_default.onnx"

@@ -20,10 +20,10 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = REPO / "rresm_infer"
 
-RUNTIME_MODULES = {"__init__", "__main__", "alignment", "calibration", "calibration_formats", "cascade", "cli", "depth",
-                   "edge_snap", "errors", "estimator", "field_stop", "formats", "igtl", "images", "live", "manifest",
-                   "memory", "openvino_session", "padding", "photometric", "range_check", "ray_batch", "rectification",
-                   "session", "stream", "writers"}
+RUNTIME_MODULES = {"__init__", "__main__", "alignment", "calibration", "calibration_formats", "cascade", "cli",
+                   "depth", "edge_snap", "errors", "estimator", "field_stop", "formats", "igtl", "images", "live",
+                   "manifest", "memory", "network", "openvino_session", "padding", "photometric", "range_check",
+                   "ray_batch", "rectification", "session", "stream", "writers"}
 
 # What each layer may not import. "onnx" is the package itself, not onnxruntime.
 FORBIDDEN = {
@@ -124,6 +124,17 @@ def test_the_runtime_is_the_listed_sdk_modules():
 
 def test_imports_go_one_way():
     assert violations() == []
+
+
+def test_the_sessions_share_the_contract_and_import_one_way():
+    """session -> openvino_session -> network: the OpenVINO session takes the graph contract from network.py,
+    never from the onnxruntime session, and the contract imports neither session."""
+    def imported(name: str) -> set[str]:
+        return {m for m, _, _ in imports_of(PACKAGE / f"{name}.py", PACKAGE.parent)}
+
+    assert not {m for m in imported("openvino_session") if m.startswith("rresm_infer.session")}
+    assert "rresm_infer.network" in imported("openvino_session") and "rresm_infer.network" in imported("session")
+    assert not {m for m in imported("network") if m.startswith(("rresm_infer.session", "rresm_infer.openvino"))}
 
 
 def test_the_checker_catches_each_kind_of_forbidden_import(tmp_path):
