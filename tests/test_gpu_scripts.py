@@ -95,7 +95,8 @@ def test_pieces_of_the_shipped_weights_fit_and_join_exactly(tmp_path):
     for half, folder in ((False, tmp_path / "fp32"), (True, tmp_path / "fp16")):
         manifest = gpu_burst.write_pieces(ckpt, folder, 15 * MiB, half=half)
         assert all(p["bytes"] <= 15 * MiB for p in manifest["pieces"])
-        assert len(manifest["pieces"]) == (2 if half else 3)  # at most 8 files come back
+        # At most 8 files come back from the device; the shipped checkpoint is float16 (17.7 MB): two pieces.
+        assert len(manifest["pieces"]) == 2
         (folder / "burst.json").write_text(json.dumps({"pieces": manifest}))
         back = gpu_burst.assemble(folder, folder / "model.pt")
         assert set(back) == set(ckpt) and back["config"] == ckpt["config"]
