@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rresm_infer import DepthEstimator, RRESMError, iter_stereo_video
+from rresm_infer import DepthEstimator, RRESMError, WarmStart, iter_stereo_video
 
 SAMPLE = Path(__file__).resolve().parent / "sample"
 
@@ -44,6 +44,8 @@ def main() -> int:
     p.add_argument("--preset", choices=("fast", "balanced", "full"), default=None,
                    help="speed preset (default: the estimator's, balanced)")
     p.add_argument("--latency-ms", type=float, default=None, help="instead of --preset: a time budget per frame")
+    p.add_argument("--warm-start", type=int, default=None, metavar="K",
+                   help="the network on every K-th frame, the previous disparity refined between (docs/speed.md)")
     p.add_argument("--demo", type=int, default=0, metavar="N", help="play an N-frame clip made from the sample")
     args = p.parse_args()
     if not args.demo and len(args.video) not in (1, 2):
@@ -57,14 +59,16 @@ def main() -> int:
             sources, stacked, calib = args.video, args.stacked, args.calib
         try:
             estimator = DepthEstimator(args.model, calib, preset=args.preset, latency_ms=args.latency_ms)
+            predict = estimator.predict if args.warm_start is None else WarmStart(estimator, args.warm_start).predict
             times = []
             for index, left, right in iter_stereo_video(*sources, stacked=stacked):
                 t0 = time.perf_counter()
-                result = estimator.predict(left, right)
+                result = predict(left, right)
                 times.append(time.perf_counter() - t0)
                 depth = result.depth
                 median = float(np.nanmedian(depth)) if depth is not None and np.isfinite(depth).any() else float("nan")
-                print(f"frame {index}: median depth {median:.1f} mm, {1 / times[-1]:.2f} fps", flush=True)
+                print(f"frame {index} ({result.source}): median depth {median:.1f} mm, {1 / times[-1]:.2f} fps",
+                      flush=True)
         except RRESMError as e:
             print(f"video_loop: error: {e}", file=sys.stderr)
             return 2

@@ -27,6 +27,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 from statistics import NormalDist
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -645,23 +646,33 @@ def _shaft_colour(shaft: _Shaft, scene: _Scene, cam_x: float, u: np.ndarray, v: 
     return colour.astype(np.float32), spec.astype(np.float32)
 
 
-def _tissue_view(layer: _Tissue, scene: _Scene, right: bool, xs: np.ndarray | None, shade: bool) -> _Hits:
-    """A tissue layer seen by the left camera at its own pixels (``xs`` None) or by the right camera through
-    columns ``xs`` (HxW, real values in [0, width - 1]).
+def _tissue_view(layer: _Tissue, scene: _Scene, cam_x: float, xs: np.ndarray | None, shade: bool) -> _Hits:
+    """A tissue layer seen by the left camera at its own pixels (``xs`` None), or by a camera ``cam_x`` mm to its
+    right (the right camera at the baseline; a moving rig's cameras elsewhere) through columns ``xs`` (HxW, real
+    values in [0, width - 1]).
 
-    The right camera's ray through x_r hits the surface at the grid column x_l with x_r = x_l - f b w(x_l). Inverting
-    that piecewise-linear, increasing map by linear interpolation is exact, and the disparity is x_l - x_r.
+    The ray of the camera at c through x_c hits the surface at the grid column x_l with x_c = x_l - f c w(x_l).
+    Inverting that piecewise-linear map by linear interpolation is exact where it increases (the generator bounds
+    the rise for c up to the baseline; elsewhere it is checked), and the disparity is f b w at x_l.
     Presence (alpha >= 0.5) is left to the caller, which blends the soft border.
     """
     cam, grid = scene.cam, scene.grid
-    if not right:
+    if xs is None:
         inner = slice(-grid.x0, -grid.x0 + cam.width)
         alpha = None if layer.alpha is None else layer.alpha[:, inner]
         if not shade:
             return _Hits(1.0 / layer.inv_depth[:, inner], alpha=alpha)
         return _Hits(1.0 / layer.inv_depth[:, inner], layer.colour[:, inner], layer.specular_left[:, inner], alpha)
-    xl = layer.to_grid(scene.grid_columns, xs)
-    depth = cam.fb / (xl - xs)
+    if cam_x == cam.baseline:
+        xl = layer.to_grid(scene.grid_columns, xs)
+        depth = cam.fb / (xl - xs)
+    else:
+        knots = grid.columns()[None, :] - cam.focal * cam_x * layer.inv_depth
+        if not np.all(np.diff(knots, axis=1) > 0):
+            raise ValueError(f"a camera {cam_x:g} mm from the left one sees this surface fold over itself: its "
+                             "view has no closed form (another seed, or less travel)")
+        xl = _RowLookup(knots)(scene.grid_columns, xs)
+        depth = 1.0 / scene.column_lookup(layer.inv_depth, xl - grid.x0)
     alpha = None
     if layer.alpha is not None:
         alpha = scene.column_lookup(layer.alpha, xl - grid.x0).astype(np.float32)
@@ -671,13 +682,16 @@ def _tissue_view(layer: _Tissue, scene: _Scene, right: bool, xs: np.ndarray | No
     map_y = np.ascontiguousarray(np.broadcast_to(np.arange(cam.height, dtype=np.float32)[:, None], map_x.shape))
     # Bicubic: bilinear resampling would leave the right view systematically blurrier than the left one.
     colour = cv2.remap(layer.colour, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-    spec = cv2.remap(layer.specular_right, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    # Highlights move with the viewer: a camera between the two takes the nearer one's.
+    highlight = layer.specular_right if cam_x > cam.baseline / 2.0 else layer.specular_left
+    spec = cv2.remap(highlight, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return _Hits(depth, colour, spec, alpha)
 
 
 def _make_scene(rng: np.random.Generator, cam: _Camera, depth_range: tuple[float, float],
-                max_instruments: int, look: Look) -> _Scene:
-    grid = _Grid(-3, cam.height, cam.width + int(math.ceil(cam.fb / depth_range[0])) + 8)
+                max_instruments: int, look: Look, margin_px: int = 0) -> _Scene:
+    """``margin_px``: grid columns added left of the image, for cameras left of the left one (a moving rig)."""
+    grid = _Grid(-3 - margin_px, cam.height, cam.width + margin_px + int(math.ceil(cam.fb / depth_range[0])) + 8)
     light = np.array([cam.baseline / 2.0, -1.0, 0.0])  # the light guide sits between the lenses, slightly above
     lo, hi = math.log(max(depth_range[0] * 1.5, 30.0)), math.log(min(depth_range[1] * 0.75, 150.0))
     centre = math.exp(rng.uniform(lo, hi))
@@ -696,14 +710,13 @@ def _make_scene(rng: np.random.Generator, cam: _Camera, depth_range: tuple[float
     return _Scene(cam, grid, light, tissues, shafts, columns, _RowLookup(index))
 
 
-def _trace(scene: _Scene, right: bool, xs: np.ndarray, candidates: list[np.ndarray],
+def _trace(scene: _Scene, cam_x: float, xs: np.ndarray, candidates: list[np.ndarray],
            shade: bool) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """Nearest-surface depth seen by one camera through columns ``xs`` (HxW; the left camera only at its own
-    pixels); with ``shade`` also the linear colour (the front flap's soft border blended over what lies behind it)
-    and the specular highlight. ``candidates``: per shaft, the pixels whose ray may hit it."""
-    cam_x = scene.cam.baseline if right else 0.0
-    queries = xs if right else None
-    back = _tissue_view(scene.tissues[0], scene, right, queries, shade)
+    """Nearest-surface depth seen by the camera ``cam_x`` mm right of the left one through columns ``xs`` (HxW; the
+    left camera itself, ``cam_x`` 0, only at its own pixels); with ``shade`` also the linear colour (the front
+    flap's soft border blended over what lies behind it) and the specular highlight. ``candidates``: per shaft, the pixels whose ray may hit it."""
+    queries = None if cam_x == 0.0 else xs
+    back = _tissue_view(scene.tissues[0], scene, cam_x, queries, shade)
     depth = back.depth.copy()
     colour = back.colour.copy() if shade else None
     spec = back.specular.copy() if shade else None
@@ -719,7 +732,7 @@ def _trace(scene: _Scene, right: bool, xs: np.ndarray, candidates: list[np.ndarr
             colour[r, c], spec[r, c] = _shaft_colour(shaft, scene, cam_x, u[nearer], v[nearer], s[nearer],
                                                      t[nearer], normal[nearer])
     if len(scene.tissues) > 1:
-        flap = _tissue_view(scene.tissues[1], scene, right, queries, shade)
+        flap = _tissue_view(scene.tissues[1], scene, cam_x, queries, shade)
         in_front = flap.depth < depth  # the flap's surface, present or not, lies in front of the solid hit
         if shade:
             # Soft border: alpha blends the flap over what it covers, while the ground truth switches at 0.5.
@@ -775,24 +788,57 @@ def render_pair(seed: int, height: int, width: int, focal_px: float = 1035.0, ba
     rng = np.random.default_rng(seed)
     cam = _Camera(height, width, float(focal_px), float(baseline_mm))
     scene = _make_scene(rng, cam, depth_range_mm, max_instruments, look)
-    xs = np.ascontiguousarray(np.broadcast_to(np.arange(width, dtype=np.float64)[None, :], (height, width)))
+    views = _render_views(scene, 0.0)
+    finish, gain, veil = _camera_response(rng, cam, views.colour_left, look, clean)
+    left = _finish(rng, views.colour_left, views.spec_left, gain, finish, clean, veil)
+    right = _finish(rng, views.colour_right, views.spec_right, gain, finish, clean, veil)
+    pair = SyntheticPair(left, right, (cam.fb / views.depth_left).astype(np.float32),
+                         (cam.fb / views.depth_right).astype(np.float32), views.occluded,
+                         views.depth_left.astype(np.float32), cam.focal, cam.baseline)
+    return _line_doubled(pair) if not clean and _happens(rng, look.interlace) else pair
 
-    cand_r = [_shaft_candidates(s, cam, cam.baseline) for s in scene.shafts]
-    depth_l, colour_l, spec_l = _trace(scene, False, xs, [_shaft_candidates(s, cam, 0.0) for s in scene.shafts],
+
+class _Views(NamedTuple):
+    """What the left camera (``*_left``) and the right one see, before the camera's response: depth (mm), linear
+    colour, highlight; and which left pixels the right camera does not see."""
+
+    depth_left: np.ndarray
+    colour_left: np.ndarray
+    spec_left: np.ndarray
+    depth_right: np.ndarray
+    colour_right: np.ndarray
+    spec_right: np.ndarray
+    occluded: np.ndarray
+
+
+def _render_views(scene: _Scene, cam_x: float) -> _Views:
+    """Both views of ``scene`` with the left camera ``cam_x`` mm right of where the scene was built (0: there)
+    and the right camera a baseline right of it."""
+    cam = scene.cam
+    height, width = cam.height, cam.width
+    right_x = cam_x + cam.baseline
+    xs = np.ascontiguousarray(np.broadcast_to(np.arange(width, dtype=np.float64)[None, :], (height, width)))
+    cand_r = [_shaft_candidates(s, cam, right_x) for s in scene.shafts]
+    depth_l, colour_l, spec_l = _trace(scene, cam_x, xs, [_shaft_candidates(s, cam, cam_x) for s in scene.shafts],
                                        True)
-    depth_r, colour_r, spec_r = _trace(scene, True, xs, cand_r, True)
+    depth_r, colour_r, spec_r = _trace(scene, right_x, xs, cand_r, True)
 
     # Occlusion: follow each left pixel's point to its right column and ask what the right camera's ray there hits.
-    disp_l = cam.fb / depth_l
-    xr = xs - disp_l
+    xr = xs - cam.fb / depth_l
     outside = (xr < 0.0) | (xr > width - 1)
     xr = np.clip(xr, 0.0, width - 1.0)
     near_col = np.rint(xr).astype(np.intp)
     rows = np.arange(height)[:, None]
-    depth_seen, _, _ = _trace(scene, True, xr, [c[rows, near_col] for c in cand_r], False)
+    depth_seen, _, _ = _trace(scene, right_x, xr, [c[rows, near_col] for c in cand_r], False)
     occluded = outside | (depth_seen < depth_l * (1.0 - 1e-6))
+    return _Views(depth_l, colour_l, spec_l, depth_r, colour_r, spec_r, occluded)  # type: ignore[arg-type]
 
-    yy, xx = np.ogrid[0:height, 0:width]
+
+def _camera_response(rng: np.random.Generator, cam: _Camera, colour_left: np.ndarray, look: Look,
+                     clean: bool) -> tuple[dict, np.ndarray, np.ndarray | None]:
+    """The camera's settings for a scene: (highlight gain, blur and noise; per-pixel gain, exposure times
+    vignetting and field stop; a smoke veil or None), exposed on ``colour_left``, the left view's linear colour."""
+    yy, xx = np.ogrid[0:cam.height, 0:cam.width]
     r2 = (((xx - cam.cx) ** 2 + (yy - cam.cy) ** 2) / (cam.cx ** 2 + cam.cy ** 2)).astype(np.float32)
     # Sensor noise 0.2-1 % of full scale (0.5-2.5 grey levels), log-uniform: more buries the faint texture deeper
     # than a real camera does (export/image_statistics.py shared_texture, docs/accuracy.md).
@@ -800,7 +846,7 @@ def render_pair(seed: int, height: int, width: int, focal_px: float = 1035.0, ba
               "noise": float(np.exp(rng.uniform(np.log(0.002), np.log(0.01))))}
     vignette = np.float32(0.0) if clean else np.float32(_draw(rng, look.vignette))
     # One exposure for both views (auto-exposure on the left image): near tissue bright, far tissue dark.
-    exposure = _draw(rng, look.exposure) / max(float(np.percentile(colour_l[::4, ::4].max(axis=-1), 90)), 1e-12)
+    exposure = _draw(rng, look.exposure) / max(float(np.percentile(colour_left[::4, ::4].max(axis=-1), 90)), 1e-12)
     gain = np.float32(exposure) * (1.0 - vignette * r2)
     veil = None
     if not clean:
@@ -808,11 +854,7 @@ def render_pair(seed: int, height: int, width: int, focal_px: float = 1035.0, ba
             gain *= _field_stop(rng, cam, r2)
         if _happens(rng, look.haze):
             veil = _smoke(rng, cam) * (gain / np.float32(exposure))[..., None]
-    left = _finish(rng, colour_l, spec_l, gain, finish, clean, veil)
-    right = _finish(rng, colour_r, spec_r, gain, finish, clean, veil)
-    pair = SyntheticPair(left, right, disp_l.astype(np.float32), (cam.fb / depth_r).astype(np.float32), occluded,
-                         depth_l.astype(np.float32), cam.focal, cam.baseline)
-    return _line_doubled(pair) if not clean and _happens(rng, look.interlace) else pair
+    return finish, gain, veil
 
 
 def _field_stop(rng: np.random.Generator, cam: _Camera, r2: np.ndarray) -> np.ndarray:

@@ -26,6 +26,7 @@ _LAZY = {
     "StereoSession": "session",
     "OutputError": "formats",
     "iter_stereo_video": "stream",
+    "WarmStart": "warm_start",
 }
 
 __all__ = [
@@ -40,6 +41,7 @@ if TYPE_CHECKING:
     from .rectification import StereoRectifier
     from .session import StereoSession
     from .stream import iter_stereo_video
+    from .warm_start import WarmStart
 
 
 def __getattr__(name: str) -> Any:

@@ -327,6 +327,14 @@ ESTIMATOR_OPTIONS = (
 )
 
 
+# Video commands (rresm-infer on a video, rresm-stream): the network on every K-th frame, warm frames between.
+WARM_START_OPTION = click.option(
+    "--warm-start", type=click.IntRange(min=1), default=None, metavar="K",
+    help="Video: run the network on at least every K-th frame and refine the previous frame's disparity on the "
+         "frames between (faster, less exact: docs/speed.md); also when a refined frame's confidence drops.  "
+         "[default: the network on every frame]")
+
+
 def estimator_options(command):
     """Adds ESTIMATOR_OPTIONS to a click command; :func:`build_estimator` takes what they parse."""
     for option in reversed(ESTIMATOR_OPTIONS):
@@ -399,14 +407,17 @@ def quiet_sdk_log() -> None:
 @click.option("--threads-per-worker", type=click.IntRange(min=1), default=None, metavar="T",
               help="The network's threads in each Ray worker, or in the one serial run.  [default: 1 on Ray; "
                    "onnxruntime's own choice in a serial run]")
+@WARM_START_OPTION
 def main(left, right, output, focal_px, baseline_mm, doffs_px, as_json, save_rectified, ply, no_alignment_check,
-         stacked, depth_scale, max_pixels, use_ray, ray_address, workers, threads_per_worker, **estimator) -> None:
+         stacked, depth_scale, max_pixels, use_ray, ray_address, workers, threads_per_worker, warm_start,
+         **estimator) -> None:
     """Depth in millimetres from a stereo endoscope pair: LEFT RIGHT images, folders of images, or videos.
 
     Folders pair by file name: the same names on both sides, or names that differ only by a left/right word
     (left/right, L/R, 0/1, im0/im1; e.g. Left_Image.png + Right_Image.png, 001_L.png + 001_R.png)."""
     from tqdm import tqdm
 
+    from .warm_start import WarmStart
     from .writers import summary, write_outputs
 
     quiet_sdk_log()
@@ -425,6 +436,10 @@ def main(left, right, output, focal_px, baseline_mm, doffs_px, as_json, save_rec
         click.echo(f"{PROG}: warning: skipped {path}: {why}", err=True)
     # A video's frames share cameras and calibration: its first frame's row fit serves every later frame.
     from_video = stacked is not None or is_video(left)
+    if warm_start is not None and not from_video:
+        raise click.UsageError("--warm-start is for a video: its frames follow each other")
+    if warm_start is not None and on_ray:
+        raise click.UsageError("--warm-start needs one video's frames in order: not with --ray")
     options = dict(estimator, focal_px=focal_px, baseline_mm=baseline_mm, doffs_px=doffs_px,
                    alignment_check=not no_alignment_check, max_pixels=max_pixels)
     if on_ray:
@@ -438,8 +453,9 @@ def main(left, right, output, focal_px, baseline_mm, doffs_px, as_json, save_rec
     report = []
     progress = tqdm(pairs, total=total, unit="pair", file=sys.stderr, disable=as_json or total == 1)
     video_rows = None
+    predict = estimator.predict if warm_start is None else WarmStart(estimator, warm_start).predict
     for stem, l, r, l_name, r_name in progress:
-        result = estimator.predict(l, r, rows=video_rows)
+        result = predict(l, r, rows=video_rows)
         if from_video and video_rows is None:
             video_rows = result.rows
         written = write_outputs(result, output, stem, save_rectified=save_rectified, ply=ply, depth_scale=depth_scale)

@@ -41,6 +41,8 @@ from .session import default_model_path, open_session
 log = logging.getLogger(__name__)
 
 ImageSource = str | Path | np.ndarray
+# An earlier frame's (disparity, confidence or None) at input size and the levels to refine it up: a warm start.
+Initial = tuple[np.ndarray, np.ndarray | None, tuple[tuple[int, int], ...]]
 # Below this share of the pixels with image content (inside the rectified window, neither saturated nor black)
 # having a valid disparity, the result is more likely a failure (wrong calibration, swapped cameras, lens covered)
 # than a scene. The model gives 0.96-0.97 on real pairs (SCARED d1k1 0.97, the sample 0.96); what a real scene may
@@ -106,6 +108,7 @@ class StereoResult:
     levels: tuple[tuple[int, int], ...] = ()  # (width, height) of each refinement level above the network, if any
     field_stop_fraction: float = 0.0  # share of the frame found to be the scope's field stop (never valid)
     beyond_range_fraction: float | None = None  # share of the frame found beyond max_disparity; None: not checked
+    source: str = "network"  # "warm": refined from an earlier frame's disparity (``initial``), the network not run
     _rectifier: StereoRectifier | None = field(default=None, repr=False)
 
     def depth_original(self) -> np.ndarray | None:
@@ -365,21 +368,28 @@ class DepthEstimator:
         pad = padding_for(nh, nw, self.session.pad_multiple)
         self.session.warmup(nh + pad.bottom, nw + pad.right)  # the padded size predict will feed
 
-    def predict(self, left: ImageSource, right: ImageSource, *, rows: RowFit | None = None) -> StereoResult:
+    def predict(self, left: ImageSource, right: ImageSource, *, rows: RowFit | None = None,
+                initial: Initial | None = None) -> StereoResult:
         """Disparity, depth and validity of one pair; each view is a file path or a uint8/uint16 image array.
 
         ``rows``: apply this row fit (an earlier pair's ``result.rows``, same cameras and size) instead of fitting
         the rows again, for this pair only; what ``align_rows=`` does for every pair. Ignored with
-        ``align_rows=False``."""
+        ``align_rows=False``. ``initial``: (disparity, confidence or None, levels): input-size maps of an earlier
+        frame, refined up ``levels`` (``cascade.refine_up``) instead of running the network; the warm start of
+        ``warm_start.WarmStart``, which chooses them."""
         if rows is not None and not isinstance(rows, RowFit):
             raise ValueError(f"rows must be a RowFit (a result's rows) or None, got {rows!r}")
         fit = _checked_fit(rows, "rows") if rows is not None else self.fixed_rows
         left_img, right_img = self._load(left, right, fit)
         h, w = left_img.shape[:2]
+        if initial is not None and (initial[0].shape != (h, w) or not initial[2]):
+            raise ValueError(f"initial: a {w}x{h} disparity and at least one level are needed, got "
+                             f"{initial[0].shape[::-1]} and {initial[2]!r}")
         name = None if isinstance(left, np.ndarray) else left
         check_aspect(w, h, name)
         try:
-            result = self._predict(left_img, right_img, self.network_size(w, h), self._preset(w, h), fit)
+            result = self._predict(left_img, right_img, self.network_size(w, h), self._preset(w, h), fit,
+                                   initial)
         except InferenceError as e:  # a run refused for memory names the network size; the input is named here
             if e.path is None and name is not None:
                 raise InferenceError(str(e), name) from None
@@ -389,12 +399,12 @@ class DepthEstimator:
         return result
 
     def _predict(self, left_img: np.ndarray, right_img: np.ndarray, net_size: tuple[int, int],
-                 preset: Preset, rows: RowFit | None = None) -> StereoResult:
+                 preset: Preset, rows: RowFit | None = None, initial: Initial | None = None) -> StereoResult:
         """``predict`` of a loaded pair with the network at ``net_size`` (width, height), refined up to the input as
         ``preset`` says (``cascade.pyramid``, ``cascade.refine_up``); ``rows``: a row fit to apply, None: fit."""
         timings: dict[str, float] = {}
         h, w = left_img.shape[:2]
-        levels = pyramid(net_size, (w, h), preset.refine_pixels)
+        levels = pyramid(net_size, (w, h), preset.refine_pixels) if initial is None else initial[2]
         warnings = _input_warnings(left_img, right_img, net_size, self.scale, cascade=bool(levels))
         with _timed(timings, "rectify"):
             rect, left_r, right_r = self._rectify(left_img, right_img)
@@ -411,8 +421,8 @@ class DepthEstimator:
             warnings += alignment.warnings()
         rows, aligned = self._realigned(left_r, right_r, content, timings, rows)
         realigned, right_r = aligned is not right_r, aligned
-        raw = self._run_at(left_r, right_r, net_size, timings)
-        if self.target_disparity is not None:
+        raw = self._run_at(left_r, right_r, net_size, timings) if initial is None else initial[:2]
+        if self.target_disparity is not None and initial is None:
             raw, net_size = self._second_pass(left_r, right_r, raw, net_size, timings)
             levels = pyramid(net_size, (w, h), preset.refine_pixels)
         if levels:
@@ -458,6 +468,7 @@ class DepthEstimator:
             levels=levels,
             field_stop_fraction=0.0 if stop is None else float(stop.mean()),
             beyond_range_fraction=beyond_fraction,
+            source="network" if initial is None else "warm",
             _rectifier=rect,
         )
 

@@ -2,8 +2,9 @@
 
 Per computed pair the server sends IMAGE ``RRESM_Depth`` (float32 mm on the rectified-left grid, 0 where not
 valid), IMAGE ``RRESM_Left`` (the rectified left view, uint8 RGB), IMAGE ``RRESM_Confidence`` (float32 in [0, 1]),
-STRING ``RRESM_Frame`` (JSON: the source frame's index, its capture and publish times, the network size) and, with
-``--points``, POLYDATA ``RRESM_Points`` (valid points in mm, rectified-left camera frame, decimated to a budget).
+STRING ``RRESM_Frame`` (JSON: the source frame's index, its capture and publish times, the network size, its
+source: network or warm) and, with ``--points``, POLYDATA ``RRESM_Points`` (valid points in mm, rectified-left
+camera frame, decimated to a budget).
 Every message of one frame carries that frame's capture time as its timestamp. The protocol is pyigtl's; what is ours is when messages are sent: a sender thread holds one frame's
 messages at most, so a slow or absent client costs dropped frames, never memory or the compute loop's time.
 ``pip install 'rresm-infer[stream]'``.
@@ -24,7 +25,8 @@ import time
 import click
 import numpy as np
 
-from .cli import OneLineErrors, build_estimator, estimator_options, quiet_sdk_log, raise_stopped
+from .cli import (WARM_START_OPTION, OneLineErrors, build_estimator, estimator_options, quiet_sdk_log,
+                  raise_stopped)
 from .errors import RRESMError
 
 log = logging.getLogger(__name__)
@@ -81,7 +83,7 @@ def frame_messages(live, points: int = 0) -> list:
         out.append(point_cloud_message(pyigtl, xyz, stamp))
     # Last, so that a client that has it has the whole frame.
     about = {"index": live.index, "captured": live.captured, "published": live.published,
-             "network_size": list(r.network_size) if r.network_size else None, "preset": r.preset,
+             "network_size": list(r.network_size) if r.network_size else None, "preset": r.preset, "source": r.source,
              "median_depth_mm": reference if r.valid.any() else None, "valid_fraction": float(r.valid.mean())}
     out.append(pyigtl.StringMessage(json.dumps(about), timestamp=stamp, device_name=DEVICES[4]))
     return out
@@ -233,7 +235,8 @@ class _StreamCommand(OneLineErrors):
               help="Read a file source at this rate (a camera's); 0: as fast as it decodes.  [default: the file's]")
 @click.option("--points", type=click.IntRange(min=0), default=0, show_default=True,
               help="Also send POLYDATA RRESM_Points with at most this many valid points (0: none).")
-def main(source, right, stacked, port, frames, fps, points, **estimator) -> None:
+@WARM_START_OPTION
+def main(source, right, stacked, port, frames, fps, points, warm_start, **estimator) -> None:
     """Live depth over OpenIGTLink: SOURCE [RIGHT] are two videos, one stacked video (--stacked), two camera
     indices (0 1), one side-by-side camera (0 --stacked horizontal) or two folders of images.
 
@@ -248,7 +251,7 @@ def main(source, right, stacked, port, frames, fps, points, **estimator) -> None
         raise click.UsageError("--calib is needed: depth in mm needs the cameras' calibration")
     frames_in, file_fps = source_frames(source, right, stacked)
     live = LiveDepth(build_estimator(**estimator), frames_in, fps=file_fps if fps is None else fps,
-                     max_frames=frames)
+                     max_frames=frames, warm_start=warm_start)
     publisher = Publisher(port)
     for s in (signal.SIGINT, signal.SIGTERM):  # pyigtl's server installs handlers of its own; ours stop the loop
         signal.signal(s, raise_stopped)

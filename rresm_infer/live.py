@@ -25,6 +25,7 @@ from .alignment import RowFit
 from .errors import ImageError
 from .estimator import DepthEstimator, StereoResult
 from .stream import frame_rate, is_video, iter_stereo_video, split_stacked
+from .warm_start import WarmStart
 
 log = logging.getLogger(__name__)
 # How many recent latencies the statistics keep: enough for a stable median, a fixed amount of memory.
@@ -152,11 +153,16 @@ class LiveDepth:
         max_frames: stop after computing this many pairs; None: at the end of the source.
         reuse_rows: apply the first pair's row fit (``result.rows``) to every later pair of its size instead of
             fitting again: the rows' offset belongs to the cameras and their calibration, not to the scene.
+        warm_start: the network on at least every this many computed pairs, the pairs between refined from the
+            last one's disparity (``warm_start.WarmStart``; ``result.source``); None: the network on every pair.
+            Pairs are computed newest first, so a slow estimator's consecutive pairs lie further apart.
     """
 
     def __init__(self, estimator: DepthEstimator, frames: Iterable[tuple[int, np.ndarray, np.ndarray]],
-                 fps: float | None = None, max_frames: int | None = None, reuse_rows: bool = True) -> None:
+                 fps: float | None = None, max_frames: int | None = None, reuse_rows: bool = True,
+                 warm_start: int | None = None) -> None:
         self.estimator = estimator
+        self._predict = estimator.predict if warm_start is None else WarmStart(estimator, warm_start).predict
         self.reuse_rows = reuse_rows
         self.rows: RowFit | None = None  # the fit applied to later pairs, once one pair had it
         self._frames = frames
@@ -192,7 +198,7 @@ class LiveDepth:
                 frame = self.slot.take()
                 if frame is None:
                     return
-                result = self.estimator.predict(frame.left, frame.right, rows=self._rows_for(frame))
+                result = self._predict(frame.left, frame.right, rows=self._rows_for(frame))
                 if self.reuse_rows and self.rows is None:
                     self.rows = getattr(result, "rows", None)
                 live = LiveResult(frame.index, frame.captured, time.time(), result)

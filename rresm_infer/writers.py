@@ -254,6 +254,7 @@ def summary(result: StereoResult, depth_scale: float = PNG_SCALE) -> dict:
         "network_size": None if result.network_size is None else list(result.network_size),
         "preset": result.preset,
         "refined_levels": [list(size) for size in result.levels],
+        "source": result.source,
         "timings_ms": {k: round(v, 3) for k, v in result.timings.items()},
         "providers": list(result.providers),
         "warnings": [*result.warnings, *([png_warning] if png_warning else [])],
