@@ -18,7 +18,7 @@ __version__ = "0.1.0"
 
 _LAZY = {
     "DepthEstimator": "estimator",
-    "StereoResult": "estimator",
+    "StereoResult": "result",
     "StereoCalibration": "calibration",
     "RectifiedCalibration": "calibration",
     "read_calibration": "calibration",
@@ -36,9 +36,10 @@ __all__ = [
 
 if TYPE_CHECKING:
     from .calibration import RectifiedCalibration, StereoCalibration, read_calibration
-    from .estimator import DepthEstimator, StereoResult
+    from .estimator import DepthEstimator
     from .formats import OutputError
     from .rectification import StereoRectifier
+    from .result import StereoResult
     from .session import StereoSession
     from .stream import iter_stereo_video
     from .warm_start import WarmStart

@@ -13,29 +13,29 @@ import time
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
 from types import MappingProxyType
-from typing import Mapping
 
-import cv2
 import numpy as np
 
-from .alignment import (DEFAULT_THRESHOLD_PX, AlignmentCheck, RowFit, aligned_right, check_alignment,
-                        identical_views_warning)
-from .calibration import RectifiedCalibration, StereoCalibration, doffs_problem, geometry_problem, read_calibration
-from .cascade import DEFAULT_PRESET, LATENCY_LADDER, PRESETS, Preset, budget_size, check_preset, pyramid, refine_up
-from .depth import depth_and_valid, image_evidence, points_from_disparity, q_matrix, valid_disparity
+from .alignment import AlignmentCheck, RowFit, aligned_right, check_alignment
+from .arguments import (check_align_rows, check_flag, check_image_source, check_min_confidence, check_min_network_side,
+                        check_target_disparity, checked_fit, model_min_side, rectified_geometry, speed_choice)
+from .calibration import RectifiedCalibration, StereoCalibration, read_calibration
+from .cascade import PRESETS, Preset, budget_size, pyramid, refine_up
+from .depth import depth_and_valid, image_evidence, q_matrix, valid_disparity
+from .diagnostics import input_warnings, output_warnings
 from .errors import CalibrationError, ImageError, InferenceError
 from .field_stop import find_field_stop
-from .images import DEFAULT_MAX_PIXELS, check_color_order, check_max_pixels, convert_color_order, load_pair
+from .images import DEFAULT_MAX_PIXELS, check_color_order, check_max_pixels, load_pair
+from .latency import choose_preset
 from .memory import check_aspect, check_fits_in_memory
+from .network import resize_confidence, run_network, to_network
 from .padding import (MAX_DISPARITY_ENLARGEMENT, MAX_UPSCALE, disparity_enlargement, network_size, pad_to_multiple,
-                      padding_for, resize_disparity, resize_image, unpad)
+                      padding_for, resize_disparity, unpad)
 from .range_check import beyond_range, beyond_range_warning, probe_size, range_symptom
 from .rectification import MAX_CACHED_RECTIFIERS, StereoRectifier
-from .network import int_metadata
+from .result import StereoResult, frozen
 from .session import default_model_path, open_session
 
 log = logging.getLogger(__name__)
@@ -43,28 +43,11 @@ log = logging.getLogger(__name__)
 ImageSource = str | Path | np.ndarray
 # An earlier frame's (disparity, confidence or None) at input size and the levels to refine it up: a warm start.
 Initial = tuple[np.ndarray, np.ndarray | None, tuple[tuple[int, int], ...]]
-# Below this share of the pixels with image content (inside the rectified window, neither saturated nor black)
-# having a valid disparity, the result is more likely a failure (wrong calibration, swapped cameras, lens covered)
-# than a scene. The model gives 0.96-0.97 on real pairs (SCARED d1k1 0.97, the sample 0.96); what a real scene may
-# lose is the strip x < d at the left edge, up to max_disparity / width (30 % at 640 px), so below 0.6 more than that
-# strip is missing.
-LOW_VALID_FRACTION = 0.6
-# The network is known to handle inputs whose shorter side is at least this many pixels (it was trained on 224 x 448
-# crops). Smaller, fine structure falls under the quarter-resolution cost volume: the sample run at scale 0.25
-# (160 x 128) gave a median of 44.7 mm against ~83 with the 5500-step model (82.6 mm with the 6000-step one, which
-# saw disparities from ~3 px, but its small-scale errors are larger: docs/accuracy.md).
-MIN_NETWORK_SIDE_PX = 256
-# The smallest disparity (input pixels) at which a median depth is still a measurement: at 2 px a 0.25 px error is a
-# 12 % depth error. With max_disparity this bounds the plausible median depth: f*B/max_disparity .. f*B/2.
-MIN_DISPARITY_PX = 2.0
-# Larger than any camera's shorter side: a model asking for more is a broken file, not a recommendation.
-MAX_MIN_NETWORK_SIDE = 8192
 # Pixels whose network confidence (graph output ``confidence``, metadata ``confidence_definition``) is below this
 # are not valid. Measured with the shipped graph (14,325 steps, rows re-aligned) on the four shared real GT frames
 # (Middlebury Motorcycle, Teddy, Cones, KITTI 000005): 0.8 drops 7.7-12.0 % of their GT pixels, 46-59 % of the
 # dropped with an error over 3 px; the EPE of what stays is 0.68-0.76 of the whole.
 DEFAULT_MIN_CONFIDENCE = 0.8
-NO_DEPTH_WARNING = "no calibration and no focal_px/baseline_mm: depth not computed, disparity only"
 
 
 @contextmanager
@@ -73,66 +56,6 @@ def _timed(timings: dict[str, float], stage: str) -> Iterator[None]:
     start = time.perf_counter()
     yield
     timings[stage] = timings.get(stage, 0.0) + (time.perf_counter() - start) * 1e3
-
-
-def _frozen(a: np.ndarray | None) -> np.ndarray | None:
-    if a is not None:
-        a.setflags(write=False)
-    return a
-
-
-@dataclass(frozen=True, eq=False)
-class StereoResult:
-    """One pair's output. Arrays are read-only; every map is on the rectified-left grid at input resolution."""
-
-    disparity: np.ndarray  # float32 px, left view
-    depth: np.ndarray | None  # float32 mm, NaN where invalid; None without calibration or focal/baseline
-    valid: np.ndarray  # bool, where depth (or disparity, without depth) can be trusted
-    rectified_left: np.ndarray  # uint8 H x W x 3 in the estimator's colour order
-    rectified_right: np.ndarray
-    Q: np.ndarray | None  # 4 x 4 reprojection matrix, None when depth is None
-    focal_px: float | None  # depth = focal_px * baseline_mm / (disparity + doffs_px)
-    baseline_mm: float | None
-    providers: tuple[str, ...]
-    timings: Mapping[str, float]  # ms per stage: rectify, field_stop, alignment and rows (when on), preprocess,
-    # inference, depth; range_check where it ran
-    warnings: tuple[str, ...]
-    color_order: str = "BGR"
-    alignment: AlignmentCheck | None = None  # None when the estimator was built with alignment_check=False
-    confidence: np.ndarray | None = None  # float32 in [0, 1] like disparity; None from a graph without that output
-    network_size: tuple[int, int] | None = None  # (width, height) the network ran at, after scale and enlarging
-    doffs_px: float = 0.0  # x-difference of the rectified principal points (Middlebury's doffs); 0 once rectified
-    rows: RowFit | None = None  # the rows' fitted vertical offset; None with align_rows=False or too few features
-    rows_realigned: bool = False  # whether rectified_right (what the network saw) was resampled by ``rows``
-    preset: str | None = None  # the speed preset that chose network_size; None for an explicit scale
-    levels: tuple[tuple[int, int], ...] = ()  # (width, height) of each refinement level above the network, if any
-    field_stop_fraction: float = 0.0  # share of the frame found to be the scope's field stop (never valid)
-    beyond_range_fraction: float | None = None  # share of the frame found beyond max_disparity; None: not checked
-    source: str = "network"  # "warm": refined from an earlier frame's disparity (``initial``), the network not run
-    _rectifier: StereoRectifier | None = field(default=None, repr=False)
-
-    def depth_original(self) -> np.ndarray | None:
-        """Depth (Z of the original left camera, mm) resampled onto the original distorted left pixel grid.
-
-        This is the grid the SCARED ground truth is on. Without a calibration the input grid is the rectified one,
-        so this is ``depth`` itself.
-        """
-        if self.depth is None:
-            return None
-        if self._rectifier is None:
-            return self.depth.copy()
-        return self._rectifier.depth_to_original(self.depth)
-
-    def points(self) -> np.ndarray:
-        """N x 3 float32 points in mm (rectified-left camera frame) of the valid pixels, row-major order."""
-        if self.Q is None:
-            raise CalibrationError("no calibration and no focal_px/baseline_mm given: there is no 3-D geometry")
-        return points_from_disparity(self.disparity, self.Q, self.valid)
-
-    def point_colors(self) -> np.ndarray:
-        """N x 3 uint8 RGB colours matching :meth:`points`."""
-        rgb = convert_color_order(self.rectified_left, self.color_order, "RGB")
-        return np.ascontiguousarray(rgb[self.valid])
 
 
 class DepthEstimator:
@@ -258,33 +181,15 @@ class DepthEstimator:
         latency_ms: float | None = None,
         range_check: bool = True,
     ) -> None:
-        if min_network_side is not None and (isinstance(min_network_side, bool) or min_network_side < 0
-                                             or not isinstance(min_network_side, (int, np.integer))):
-            raise ValueError(f"min_network_side must be a non-negative integer or None, got {min_network_side!r}")
-        if not (isinstance(min_confidence, (int, float, np.number)) and not isinstance(min_confidence, bool)
-                and 0.0 <= min_confidence <= 1.0):  # also refuses NaN, a string and None
-            raise ValueError(f"min_confidence must be a number in [0, 1], got {min_confidence!r}")
-        self.min_confidence = float(min_confidence)
-        if target_disparity is not None and not (isinstance(target_disparity, (int, float, np.number))
-                                                 and not isinstance(target_disparity, bool)
-                                                 and 0 < target_disparity < float("inf")):
-            raise ValueError(f"target_disparity must be a positive, finite number of pixels or None, got "
-                             f"{target_disparity!r}")
-        self.target_disparity = None if target_disparity is None else float(target_disparity)
-        if not isinstance(range_check, (bool, np.bool_)):
-            raise ValueError(f"range_check must be True or False, got {range_check!r}")
-        self.range_check = bool(range_check)
+        min_network_side = check_min_network_side(min_network_side)
+        self.min_confidence = check_min_confidence(min_confidence)
+        self.target_disparity = check_target_disparity(target_disparity)
+        self.range_check = check_flag("range_check", range_check)
         self.max_pixels = check_max_pixels(max_pixels)  # per view; see rresm_infer.images
         self.alignment_check = bool(alignment_check)
-        if align_rows is None:  # what result.rows is after a pair with too few features: fit every pair
-            align_rows = True
-        if not isinstance(align_rows, (bool, np.bool_, RowFit)):
-            raise ValueError(f"align_rows must be True, False, None or a RowFit (a result's rows), got {align_rows!r}")
-        self.align_rows = True if isinstance(align_rows, RowFit) else bool(align_rows)
-        self.fixed_rows: RowFit | None = _checked_fit(align_rows, "align_rows") if isinstance(align_rows, RowFit) \
-            else None
+        self.align_rows, self.fixed_rows = check_align_rows(align_rows)
         self.color_order = check_color_order(color_order)
-        self.preset = _speed_choice(preset, scale, latency_ms)
+        self.preset = speed_choice(preset, scale, latency_ms)
         self.scale = 1.0 if scale is None else float(scale)
         self.latency_ms = None if latency_ms is None else float(latency_ms)
         self._latency_budgets: dict[tuple[int, int], Preset] = {}  # (w, h) -> what latency_ms chose, once measured
@@ -292,7 +197,7 @@ class DepthEstimator:
         if calibration is not None and not isinstance(calibration, (StereoCalibration, RectifiedCalibration)):
             calibration = read_calibration(calibration)
         self.calibration: StereoCalibration | RectifiedCalibration | None = calibration
-        self._rectified = _rectified_geometry(calibration, focal_px, baseline_mm, doffs_px)
+        self._rectified = rectified_geometry(calibration, focal_px, baseline_mm, doffs_px)
         geometry = self._rectified
         self.focal_px = None if geometry is None else geometry.focal_px
         self.baseline_mm = None if geometry is None else geometry.baseline_mm
@@ -379,7 +284,7 @@ class DepthEstimator:
         ``warm_start.WarmStart``, which chooses them."""
         if rows is not None and not isinstance(rows, RowFit):
             raise ValueError(f"rows must be a RowFit (a result's rows) or None, got {rows!r}")
-        fit = _checked_fit(rows, "rows") if rows is not None else self.fixed_rows
+        fit = checked_fit(rows, "rows") if rows is not None else self.fixed_rows
         left_img, right_img = self._load(left, right, fit)
         h, w = left_img.shape[:2]
         if initial is not None and (initial[0].shape != (h, w) or not initial[2]):
@@ -405,7 +310,7 @@ class DepthEstimator:
         timings: dict[str, float] = {}
         h, w = left_img.shape[:2]
         levels = pyramid(net_size, (w, h), preset.refine_pixels) if initial is None else initial[2]
-        warnings = _input_warnings(left_img, right_img, net_size, self.scale, cascade=bool(levels))
+        warnings = input_warnings(left_img, right_img, net_size, self.scale, cascade=bool(levels))
         with _timed(timings, "rectify"):
             rect, left_r, right_r = self._rectify(left_img, right_img)
         window = rect.valid_left() if rect is not None else None
@@ -444,14 +349,14 @@ class DepthEstimator:
             depth = None
             if focal is not None:
                 depth, valid = depth_and_valid(disparity, focal, baseline, valid, doffs)
-            warnings += _output_warnings(disparity, valid, content, max_disp, focal, baseline, doffs)
+            warnings += output_warnings(disparity, valid, content, max_disp, focal, baseline, doffs)
         return StereoResult(
-            disparity=_frozen(disparity.astype(np.float32, copy=False)),
-            depth=_frozen(depth),
-            valid=_frozen(valid),
-            rectified_left=_frozen(left_r),
-            rectified_right=_frozen(right_r),
-            Q=_frozen(None if Q is None else np.array(Q, dtype=np.float64)),
+            disparity=frozen(disparity.astype(np.float32, copy=False)),
+            depth=frozen(depth),
+            valid=frozen(valid),
+            rectified_left=frozen(left_r),
+            rectified_right=frozen(right_r),
+            Q=frozen(None if Q is None else np.array(Q, dtype=np.float64)),
             focal_px=focal,
             baseline_mm=baseline,
             providers=self.providers,
@@ -459,7 +364,7 @@ class DepthEstimator:
             warnings=tuple(warnings),
             color_order=self.color_order,
             alignment=alignment,
-            confidence=_frozen(confidence),
+            confidence=frozen(confidence),
             network_size=net_size,
             doffs_px=doffs,
             rows=rows,
@@ -520,26 +425,9 @@ class DepthEstimator:
                 self._latency_budgets.pop((int(image_size[1]), int(image_size[0])), None)
 
     def _measure_latency(self, width: int, height: int) -> Preset:
-        left, right = _textured_pair(width, height)
         full = network_size(width, height, 1.0, self.min_network_side)
-        chosen = LATENCY_LADDER[0]
-        for rung in LATENCY_LADDER:
-            size = budget_size(full, rung.network_pixels)
-            run = partial(self._predict, left, right, size, rung)
-            run()  # the first run at a shape pays onnxruntime's set-up
-            start = time.perf_counter()
-            run()
-            ms = (time.perf_counter() - start) * 1e3
-            log.info("latency: %dx%d network for %dx%d pairs takes %.0f ms", *size, width, height, ms)
-            if ms > self.latency_ms:  # type: ignore[operator]
-                break
-            chosen = rung
-            if size == full:
-                break  # already the full network
-        if chosen == LATENCY_LADDER[0] and ms > self.latency_ms:  # type: ignore[operator]
-            log.warning("latency_ms %g: even the smallest network takes %.0f ms per %dx%d pair; using it",
-                        self.latency_ms, ms, width, height)
-        return chosen
+        return choose_preset(lambda left, right, size, rung: self._predict(left, right, size, rung), width, height,
+                             full, self.latency_ms)  # type: ignore[arg-type]
 
     def _load(self, left: ImageSource, right: ImageSource,
               fixed: RowFit | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -577,10 +465,10 @@ class DepthEstimator:
         check_fits_in_memory(net_size[1] + pad.bottom, net_size[0] + pad.right, self.session.max_disparity,
                              what=f"for a {left.shape[1]}x{left.shape[0]} pair, the network input")
         with _timed(timings, "preprocess"):
-            batch_l, pad = pad_to_multiple(self._to_network(left, net_size), self.session.pad_multiple)
-            batch_r, _ = pad_to_multiple(self._to_network(right, net_size), self.session.pad_multiple)
+            batch_l, pad = pad_to_multiple(to_network(left, net_size, self.color_order), self.session.pad_multiple)
+            batch_r, _ = pad_to_multiple(to_network(right, net_size, self.color_order), self.session.pad_multiple)
         with _timed(timings, "inference"):
-            raw_disparity, raw_confidence = _run_network(self.session, batch_l, batch_r)
+            raw_disparity, raw_confidence = run_network(self.session, batch_l, batch_r)
         disparity = self._finite(unpad(raw_disparity, pad)[0, 0], "disparities")
         if raw_confidence is None:
             return disparity, None
@@ -661,186 +549,3 @@ class DepthEstimator:
         cy = (h - 1) / 2.0 if g.cy is None else g.cy
         return g.focal_px, g.baseline_mm, g.doffs_px, q_matrix(g.focal_px, g.baseline_mm, cx, cy, g.doffs_px)
 
-    def _to_network(self, image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-        """uint8 H x W x 3 (estimator order) -> float32 1 x 3 x h x w RGB in [0, 1]."""
-        rgb = convert_color_order(resize_image(image, size), self.color_order, "RGB")
-        return (np.transpose(rgb, (2, 0, 1))[None].astype(np.float32)) / np.float32(255.0)
-
-
-def _checked_fit(fit: RowFit, name: str) -> RowFit:
-    """A row fit given to be applied: refused where it could not be (non-finite terms) or would not be (beyond the
-    alignment threshold: the calibration does not fit), rather than silently left out. One under 0.1 px is taken:
-    it moves nothing, as a fitted one would not."""
-    terms = (fit.offset_px, fit.tilt_px, fit.stretch_px)
-    if not all(np.isfinite(terms)) or fit.width < 1 or fit.height < 1:
-        raise ValueError(f"{name}: the row fit's terms must be finite and its size positive, got {fit!r}")
-    if fit.largest_px > DEFAULT_THRESHOLD_PX:
-        raise ValueError(f"{name}: the row fit reaches {fit.largest_px:.2f} px, beyond the {DEFAULT_THRESHOLD_PX:g} px "
-                         "a re-alignment corrects (there the calibration does not fit the images)")
-    return fit
-
-
-def _speed_choice(preset: str | None, scale: float | None, latency_ms: float | None) -> str | None:
-    """The preset of the one speed request among ``preset``, ``scale`` and ``latency_ms``: none given is the
-    default preset; a scale or a latency is no preset (None)."""
-    given = [name for name, value in (("preset", preset), ("scale", scale), ("latency_ms", latency_ms))
-             if value is not None]
-    if len(given) > 1:
-        raise ValueError(f"give one of preset, scale and latency_ms, not {' and '.join(given)}")
-    if scale is not None and not (isinstance(scale, (int, float, np.number)) and 0 < scale <= 1):
-        raise ValueError(f"scale must be in (0, 1], got {scale!r}")
-    if latency_ms is not None and not (isinstance(latency_ms, (int, float, np.number))
-                                       and not isinstance(latency_ms, bool) and 0 < latency_ms < float("inf")):
-        raise ValueError(f"latency_ms must be a positive number of milliseconds, got {latency_ms!r}")
-    if not given:
-        return DEFAULT_PRESET
-    return None if preset is None else check_preset(preset)
-
-
-def _textured_pair(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """A BGR pair of smoothed noise, the right view the left moved 16 px: the latency measurement's input, textured
-    so that the row fit and the refinement take their usual paths."""
-    rng = np.random.default_rng(0)
-    noise = cv2.GaussianBlur(rng.random((height, width + 16)).astype(np.float32), (0, 0), 2.0)
-    grey = cv2.normalize(noise, None, 40, 215, cv2.NORM_MINMAX).astype(np.uint8)
-    left, right = grey[:, 16:], grey[:, :-16]
-    return (np.ascontiguousarray(np.repeat(left[..., None], 3, 2)),
-            np.ascontiguousarray(np.repeat(right[..., None], 3, 2)))
-
-
-def _rectified_geometry(
-    calibration: StereoCalibration | RectifiedCalibration | None,
-    focal_px: float | None, baseline_mm: float | None, doffs_px: float | None,
-) -> RectifiedCalibration | None:
-    """The rectified pair's geometry: the calibration's (a Middlebury calib.txt) or the given numbers, or None."""
-    if (focal_px is None) != (baseline_mm is None):
-        raise ValueError("give both focal_px and baseline_mm, or neither")
-    if calibration is not None and (focal_px is not None or doffs_px is not None):
-        raise ValueError("focal_px/baseline_mm/doffs_px are for rectified inputs; with a calibration they come from it")
-    if doffs_px is not None and focal_px is None:
-        raise ValueError("doffs_px needs focal_px and baseline_mm")
-    if isinstance(calibration, RectifiedCalibration):
-        return calibration
-    if focal_px is None:
-        return None
-    problem = geometry_problem(focal_px, baseline_mm) or doffs_problem(0.0 if doffs_px is None else doffs_px)
-    if problem is not None:
-        raise ValueError(f"focal_px/baseline_mm/doffs_px: {problem}")
-    return RectifiedCalibration(focal_px, baseline_mm, 0.0 if doffs_px is None else doffs_px)  # type: ignore[arg-type]
-
-
-# What predict takes for a view, in the words of the error a caller gets for anything else.
-ACCEPTED_SOURCES = ("a file path (str or pathlib.Path) or a numpy uint8/uint16 image array "
-                    "(H x W, H x W x 3 or H x W x 4)")
-
-
-def check_image_source(source: object, side: str) -> None:
-    """An ImageError naming what was given, unless ``source`` is a path or an array (whose pixels load_pair checks).
-
-    Without it a list or None reaches pathlib and surfaces as a TypeError about os.PathLike.
-    """
-    if isinstance(source, (str, Path, np.ndarray)):
-        return
-    kind = type(source)
-    name = kind.__qualname__ if kind.__module__ == "builtins" else f"{kind.__module__}.{kind.__qualname__}"
-    hint = "; np.asarray(x, dtype=np.uint8) makes one from a list" if isinstance(source, (list, tuple)) else ""
-    raise ImageError(f"{side} image is a {name}; give {ACCEPTED_SOURCES}{hint}")
-
-
-def model_min_side(session) -> int:
-    """The shorter side (px) the model asks its inputs to be enlarged to (metadata ``min_network_side``), 0 if none."""
-    if "min_network_side" not in session.metadata:
-        return 0
-    return int_metadata(session.metadata, "min_network_side", session.path, MAX_MIN_NETWORK_SIDE)
-
-
-def _run_network(session, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    """(disparity, confidence or None) from the session; a stand-in with ``run`` alone (the benchmark's PyTorch
-    session) gives no confidence."""
-    run_outputs = getattr(session, "run_outputs", None)
-    if run_outputs is None:
-        return session.run(left, right), None
-    out = run_outputs(left, right)
-    return out.disparity, out.confidence
-
-
-def resize_confidence(confidence: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """The network-resolution confidence on the (width, height) input grid, bilinearly, clipped to [0, 1]."""
-    if confidence.shape[::-1] != tuple(size):
-        confidence = cv2.resize(confidence, size, interpolation=cv2.INTER_LINEAR)
-    return np.clip(confidence, 0.0, 1.0).astype(np.float32, copy=False)
-
-
-def _input_warnings(
-    left: np.ndarray, right: np.ndarray, net_size: tuple[int, int], scale: float, cascade: bool = False
-) -> list[str]:
-    """Warnings about the pair itself, before the network runs: the same picture twice, an input too small (not
-    where the network runs small on purpose and its disparity is refined up to the input: ``cascade``)."""
-    small = None if cascade else _small_input_warning(left.shape[1], left.shape[0], net_size, scale)
-    found = [identical_views_warning(left, right), small]
-    return [w for w in found if w is not None]
-
-
-def _small_input_warning(w: int, h: int, net_size: tuple[int, int], scale: float) -> str | None:
-    nw, nh = net_size
-    if min(nw, nh) >= MIN_NETWORK_SIDE_PX:
-        return None
-    how = f" (scale {scale:g} of {w}x{h})" if scale < 1 else ""
-    advice = "; use a larger scale" if min(w, h) >= MIN_NETWORK_SIDE_PX else ""
-    return (
-        f"the network runs at {nw}x{nh} px{how}, under the {MIN_NETWORK_SIDE_PX} px shorter side it is known to "
-        f"handle: depth is unreliable{advice}"
-    )
-
-
-def _output_warnings(
-    disparity: np.ndarray, valid: np.ndarray, content: np.ndarray,
-    max_disp: float, focal: float | None, baseline: float | None, doffs: float = 0.0,
-) -> list[str]:
-    """Warnings about what came out: too little valid, a median depth the rig cannot measure, saturation. (What the
-    depth PNG cannot hold is the writer's: ``writers.depth_png_warning``.)"""
-    found = [_low_valid_warning(valid, content)]
-    if focal is None:
-        found.append(NO_DEPTH_WARNING)
-    else:
-        fb = focal * baseline  # type: ignore[operator]
-        found.append(_median_depth_warning(disparity, content, max_disp, fb, doffs))
-    saturated = float(np.mean(disparity >= max_disp))
-    if saturated > 0.01:
-        found.append(f"{saturated:.1%} of disparities reach max_disparity {max_disp:g} px: scene too close")
-    return [w for w in found if w is not None]
-
-
-def _low_valid_warning(valid: np.ndarray, content: np.ndarray) -> str | None:
-    if not content.any():
-        return "no pixel of the left view has image content (all black, saturated or outside the rectified image)"
-    fraction = float(valid.sum() / content.sum())
-    if fraction >= LOW_VALID_FRACTION:
-        return None
-    return (
-        f"only {fraction:.0%} of the pixels with image content have a valid disparity (real pairs: over 90 %); "
-        "check the calibration and the left/right order"
-    )
-
-
-def _median_depth_warning(
-    disparity: np.ndarray, content: np.ndarray, max_disp: float, fb: float, doffs: float = 0.0
-) -> str | None:
-    """The median over every content pixel, valid or not, so a scene mostly beyond max_disparity shows too.
-
-    The bounds are on the network's disparity d (its range and precision); the depths quoted add ``doffs``.
-    """
-    if not content.any():
-        return None
-    median = float(np.median(disparity[content]))
-    if MIN_DISPARITY_PX <= median < max_disp:
-        return None
-    depth = f"{fb / (median + doffs):.1f} mm" if median + doffs > 0 else "beyond infinity"
-    # A negative doffs (rare) can put either end at or beyond infinity.
-    near = f"{fb / (max_disp + doffs):.1f}" if max_disp + doffs > 0 else "infinity"
-    far = f"{fb / (MIN_DISPARITY_PX + doffs):.0f} mm" if MIN_DISPARITY_PX + doffs > 0 else "infinity"
-    return (
-        f"median depth {depth} (disparity {median:.2f} px) is outside what this calibration measures, "
-        f"{near}..{far} (disparities {MIN_DISPARITY_PX:g}..{max_disp:g} px): "
-        "check the focal length, baseline and left/right order"
-    )

@@ -23,7 +23,8 @@ import numpy as np
 
 from .alignment import RowFit
 from .errors import ImageError
-from .estimator import DepthEstimator, StereoResult
+from .estimator import DepthEstimator
+from .result import StereoResult
 from .stream import frame_rate, is_video, iter_stereo_video, split_stacked
 from .warm_start import WarmStart
 

@@ -4,7 +4,8 @@ Contract: inputs ``left`` and ``right`` float32 [N, 3, H, W] RGB in [0, 1], outp
 [N, 1, H, W] in pixels (left view) and, in graphs exported since the confidence map, ``confidence`` float32
 [N, 1, H, W] in [0, 1] (metadata ``confidence_definition`` says what it is; older graphs without it still load,
 and give None); H and W multiples of metadata ``pad_multiple``. ``session`` (onnxruntime) and ``openvino_session``
-import this module and not each other, except where ``session.open_session`` picks OpenVINO's.
+import this module and not each other, except where ``session.open_session`` picks OpenVINO's. Also the tensors an
+image becomes on the way in (``to_network``) and what a run's maps become on the way out.
 """
 from __future__ import annotations
 
@@ -12,11 +13,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Mapping, NamedTuple
 
+import cv2
 import numpy as np
 
 from .errors import InferenceError, ModelError
 from .formats import require_regular_file
+from .images import convert_color_order
 from .memory import check_fits_in_memory
+from .padding import resize_image
 
 INPUT_NAMES = ("left", "right")
 OUTPUT_NAME = "disparity"
@@ -125,3 +129,26 @@ def check_model_file(path: Path) -> None:
 def first_line(e: BaseException) -> str:
     text = str(e).strip()
     return text.splitlines()[0] if text else type(e).__name__
+
+
+def to_network(image: np.ndarray, size: tuple[int, int], color_order: str) -> np.ndarray:
+    """uint8 H x W x 3 in ``color_order`` -> float32 1 x 3 x h x w RGB in [0, 1] at ``size`` (width, height)."""
+    rgb = convert_color_order(resize_image(image, size), color_order, "RGB")
+    return (np.transpose(rgb, (2, 0, 1))[None].astype(np.float32)) / np.float32(255.0)
+
+
+def run_network(session, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """(disparity, confidence or None) from the session; a stand-in with ``run`` alone (the benchmark's PyTorch
+    session) gives no confidence."""
+    run_outputs = getattr(session, "run_outputs", None)
+    if run_outputs is None:
+        return session.run(left, right), None
+    out = run_outputs(left, right)
+    return out.disparity, out.confidence
+
+
+def resize_confidence(confidence: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The network-resolution confidence on the (width, height) input grid, bilinearly, clipped to [0, 1]."""
+    if confidence.shape[::-1] != tuple(size):
+        confidence = cv2.resize(confidence, size, interpolation=cv2.INTER_LINEAR)
+    return np.clip(confidence, 0.0, 1.0).astype(np.float32, copy=False)

@@ -19,7 +19,9 @@ import numpy as np
 from .alignment import RowFit
 from .calibration import StereoCalibration
 from .cascade import budget_size, pyramid
-from .estimator import DepthEstimator, ImageSource, StereoResult, check_image_source
+from .arguments import check_image_source
+from .estimator import DepthEstimator, ImageSource
+from .result import StereoResult
 from .images import load_pair
 
 log = logging.getLogger(__name__)

@@ -21,7 +21,7 @@ import numpy as np
 
 from .depth import depth_statistics
 from .errors import ImageError
-from .estimator import StereoResult
+from .result import StereoResult
 from .formats import PNG_SCALE, check_output_folder, encode_uint16_png, write_all_or_nothing
 from .images import convert_color_order
 

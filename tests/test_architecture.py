@@ -20,10 +20,11 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = REPO / "rresm_infer"
 
-RUNTIME_MODULES = {"__init__", "__main__", "alignment", "calibration", "calibration_formats", "cascade", "cli",
-                   "depth", "edge_snap", "errors", "estimator", "field_stop", "formats", "igtl", "images", "live",
-                   "manifest", "memory", "network", "openvino_session", "padding", "photometric", "range_check",
-                   "ray_batch", "rectification", "session", "stream", "warm_start", "writers"}
+RUNTIME_MODULES = {"__init__", "__main__", "alignment", "arguments", "calibration", "calibration_formats", "cascade",
+                   "cli", "depth", "diagnostics", "edge_snap", "errors", "estimator", "field_stop", "formats", "igtl",
+                   "images", "latency", "live", "manifest", "memory", "network", "openvino_session", "padding",
+                   "photometric", "range_check", "ray_batch", "rectification", "result", "session", "stream",
+                   "warm_start", "writers"}
 
 # What each layer may not import. "onnx" is the package itself, not onnxruntime.
 FORBIDDEN = {

@@ -372,7 +372,8 @@ def model_predictor(model: Path, providers: str = "auto", min_network_side: int 
                     preset: str | None = None) -> Predictor:
     """The RRESM model through the runtime's estimator, on already rectified pairs (no calibration): its disparity
     and, where the graph has one, its confidence. ``preset`` None: the estimator's default."""
-    from ..estimator import NO_DEPTH_WARNING, DepthEstimator  # here: SGBM-only use needs no session stack
+    from ..diagnostics import NO_DEPTH_WARNING
+    from ..estimator import DepthEstimator  # here: SGBM-only use needs no session stack
 
     # Disparity is what is scored: that the pairs come without depth geometry is no news to the user.
     _drop_log_lines(logging.getLogger("rresm_infer.estimator"), NO_DEPTH_WARNING)
