@@ -293,7 +293,7 @@ class DepthEstimator:
         name = None if isinstance(left, np.ndarray) else left
         check_aspect(w, h, name)
         try:
-            result = self._predict(left_img, right_img, self.network_size(w, h), self._preset(w, h), fit,
+            result = self._predict(left_img, right_img, self.network_size(w, h), self.preset_for(w, h), fit,
                                    initial)
         except InferenceError as e:  # a run refused for memory names the network size; the input is named here
             if e.path is None and name is not None:
@@ -519,9 +519,9 @@ class DepthEstimator:
         """(width, height) the network runs at for input images of ``width`` x ``height``: the input (enlarged
         where small, ``min_network_side``) times ``scale``, or shrunk to the preset's or the latency's pixels."""
         return budget_size(network_size(width, height, self.scale, self.min_network_side),
-                           self._preset(width, height).network_pixels)
+                           self.preset_for(width, height).network_pixels)
 
-    def _preset(self, width: int, height: int) -> Preset:
+    def preset_for(self, width: int, height: int) -> Preset:
         """The preset in force for this input size: the named one, the latency budget's choice, or (an explicit
         ``scale``) no bound on the network and every level refined."""
         if self.latency_ms is not None:

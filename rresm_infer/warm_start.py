@@ -102,7 +102,7 @@ class WarmStart:
     def levels(self, width: int, height: int) -> tuple[tuple[int, int], ...]:
         """(width, height) of the levels a warm frame of this input size refines at, coarsest first: the
         cascade's largest level times ``start_scale``, then the cascade's pyramid from there."""
-        refine_pixels = self.estimator._preset(width, height).refine_pixels
+        refine_pixels = self.estimator.preset_for(width, height).refine_pixels
         top = budget_size((width, height), refine_pixels)
         start = (max(1, round(top[0] * self.start_scale)), max(1, round(top[1] * self.start_scale)))
         if start == top:
