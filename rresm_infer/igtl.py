@@ -22,6 +22,8 @@ import struct
 import sys
 import threading
 import time
+from pathlib import Path
+
 import click
 import numpy as np
 
@@ -249,6 +251,11 @@ def main(source, right, stacked, port, frames, fps, points, warm_start, **estima
     require_pyigtl()
     if estimator["calib"] is None:
         raise click.UsageError("--calib is needed: depth in mm needs the cameras' calibration")
+    if right is not None and Path(str(source)).is_dir():  # the SDK log is silenced here: the command says it
+        from .cli import folder_pairs
+
+        for path, why in folder_pairs(Path(str(source)), Path(str(right)))[1]:
+            click.echo(f"{PROG}: warning: skipped {path}: {why}", err=True)
     frames_in, file_fps = source_frames(source, right, stacked)
     live = LiveDepth(build_estimator(**estimator), frames_in, fps=file_fps if fps is None else fps,
                      max_frames=frames, warm_start=warm_start)

@@ -321,3 +321,24 @@ def test_later_frames_reuse_the_first_frames_row_fit(tmp_path):
     assert len(results) >= 2 and live.rows is results[0].result.rows is not None
     assert all(r.result.rows is live.rows for r in results[1:])
     np.testing.assert_array_equal(results[-1].result.rectified_right, results[0].result.rectified_right)
+
+
+def test_a_folder_source_names_each_file_it_skips(tmp_path):
+    """rresm-stream silences the SDK's log (it prints its own lines): a folder entry left out is still said, once,
+    on stderr, as rresm-infer says it, and the good pair streams."""
+    left, right = tmp_path / "left", tmp_path / "right"
+    left.mkdir()
+    right.mkdir()
+    for folder, view in ((left, "left.png"), (right, "right.png")):
+        (folder / "a.png").write_bytes((SAMPLE / view).read_bytes())
+    (left / "b.png").symlink_to(tmp_path / "nowhere.png")  # a broken link
+    (right / "b.png").write_bytes((SAMPLE / "right.png").read_bytes())
+    server = Server(left, right, "--calib", CALIB, "--preset", "fast", "--fps", 5, port=free_port())
+    assert server.wait() == 0, server.lines
+    skipped = [line for line in server.lines if "skipped" in line]
+    assert len(skipped) == 2, server.lines
+    assert any(str(left / "b.png") in line and "broken" in line for line in skipped), skipped
+    assert any(str(right / "b.png") in line and "partner" in line for line in skipped), skipped
+    assert all(line.startswith("rresm-stream: warning: skipped ") for line in skipped)
+    status = [line for line in server.lines if "frames in" in line]
+    assert status and "frames in 1," in status[-1], status
