@@ -31,6 +31,8 @@ from .warm_start import WarmStart
 log = logging.getLogger(__name__)
 # How many recent latencies the statistics keep: enough for a stable median, a fixed amount of memory.
 LATENCY_WINDOW = 256
+# How long ``close`` waits for the reader: one frame's decode, with room for a loaded machine.
+READER_JOIN_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -190,6 +192,9 @@ class LiveDepth:
         except BaseException as e:  # handed to the consumer, which raises it in its own thread
             error = e
         finally:
+            close = getattr(self._frames, "close", None)
+            if close is not None:  # a generator over a video: its capture is released here, not at exit
+                close()
             self.slot.close(error)
 
     def __iter__(self) -> Iterator[LiveResult]:
@@ -216,8 +221,11 @@ class LiveDepth:
         return fit
 
     def close(self) -> None:
-        """Stop the reader (it ends at its next frame)."""
+        """Stop the reader and wait for it to end (at its next frame; at most ``READER_JOIN_S``): a reader thread
+        still inside a video decoder while the interpreter exits can abort the process."""
         self._stop.set()
+        if self._reader.is_alive() and self._reader is not threading.current_thread():
+            self._reader.join(READER_JOIN_S)
 
     @property
     def median_latency_ms(self) -> float | None:

@@ -80,7 +80,8 @@ def soak(tmp_path: Path, model: Path, frames: int) -> dict[str, float]:
 def _check(stats: dict[str, float]) -> None:
     print(f"soak: {stats}")
     assert stats["rss_growth_mb"] < MAX_GROWTH_MB, stats
-    assert stats["fd_growth"] == 0, stats  # every video handle and temp file closed
+    # Every video handle and temp file closed: none more open than before (fewer: an earlier test's, closed since).
+    assert stats["fd_growth"] <= 0, stats
 
 
 def test_soak(tmp_path, red_model):
