@@ -126,6 +126,14 @@ def check_image_source(source: object, side: str) -> None:
     raise ImageError(f"{side} image is a {name}; give {ACCEPTED_SOURCES}{hint}")
 
 
+def check_initial(disparity: object, levels: object, width: int, height: int) -> None:
+    """A ValueError unless a warm start's disparity is a ``width`` x ``height`` array and it has a level to refine."""
+    shape = getattr(disparity, "shape", None)
+    if shape != (height, width) or not levels:
+        raise ValueError(f"initial: a {width}x{height} disparity and at least one level are needed, got "
+                         f"{'a ' + type(disparity).__name__ if shape is None else shape[::-1]} and {levels!r}")
+
+
 def model_min_side(session) -> int:
     """The shorter side (px) the model asks its inputs to be enlarged to (metadata ``min_network_side``), 0 if none."""
     if "min_network_side" not in session.metadata:

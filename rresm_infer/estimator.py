@@ -11,7 +11,7 @@ import logging
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from types import MappingProxyType
@@ -19,8 +19,9 @@ from types import MappingProxyType
 import numpy as np
 
 from .alignment import AlignmentCheck, RowFit, aligned_right, check_alignment
-from .arguments import (check_align_rows, check_flag, check_image_source, check_min_confidence, check_min_network_side,
-                        check_target_disparity, checked_fit, model_min_side, rectified_geometry, speed_choice)
+from .arguments import (check_align_rows, check_flag, check_image_source, check_initial, check_min_confidence,
+                        check_min_network_side, check_target_disparity, checked_fit, model_min_side,
+                        rectified_geometry, speed_choice)
 from .calibration import RectifiedCalibration, StereoCalibration, read_calibration
 from .cascade import PRESETS, Preset, budget_size, pyramid, refine_up
 from .depth import depth_and_valid, image_evidence, q_matrix, valid_disparity
@@ -42,7 +43,9 @@ log = logging.getLogger(__name__)
 
 ImageSource = str | Path | np.ndarray
 # An earlier frame's (disparity, confidence or None) at input size and the levels to refine it up: a warm start.
-Initial = tuple[np.ndarray, np.ndarray | None, tuple[tuple[int, int], ...]]
+# The disparity may be a function of this frame's rectified left view (an optical flow from the earlier one), so
+# that the view is rectified once, here.
+Initial = tuple[np.ndarray | Callable[[np.ndarray], np.ndarray], np.ndarray | None, tuple[tuple[int, int], ...]]
 # Pixels whose network confidence (graph output ``confidence``, metadata ``confidence_definition``) is below this
 # are not valid. Measured with the shipped graph (14,325 steps, rows re-aligned) on the four shared real GT frames
 # (Middlebury Motorcycle, Teddy, Cones, KITTI 000005): 0.8 drops 7.7-12.0 % of their GT pixels, 46-59 % of the
@@ -281,15 +284,15 @@ class DepthEstimator:
         the rows again, for this pair only; what ``align_rows=`` does for every pair. Ignored with
         ``align_rows=False``. ``initial``: (disparity, confidence or None, levels): input-size maps of an earlier
         frame, refined up ``levels`` (``cascade.refine_up``) instead of running the network; the warm start of
-        ``warm_start.WarmStart``, which chooses them."""
+        ``warm_start.WarmStart``, which chooses them. The disparity may be given as a function of this pair's
+        rectified left view that returns it."""
         if rows is not None and not isinstance(rows, RowFit):
             raise ValueError(f"rows must be a RowFit (a result's rows) or None, got {rows!r}")
         fit = checked_fit(rows, "rows") if rows is not None else self.fixed_rows
         left_img, right_img = self._load(left, right, fit)
         h, w = left_img.shape[:2]
-        if initial is not None and (initial[0].shape != (h, w) or not initial[2]):
-            raise ValueError(f"initial: a {w}x{h} disparity and at least one level are needed, got "
-                             f"{initial[0].shape[::-1]} and {initial[2]!r}")
+        if initial is not None and not callable(initial[0]):
+            check_initial(initial[0], initial[2], w, h)
         name = None if isinstance(left, np.ndarray) else left
         check_aspect(w, h, name)
         try:
@@ -326,7 +329,13 @@ class DepthEstimator:
             warnings += alignment.warnings()
         rows, aligned = self._realigned(left_r, right_r, content, timings, rows)
         realigned, right_r = aligned is not right_r, aligned
-        raw = self._run_at(left_r, right_r, net_size, timings) if initial is None else initial[:2]
+        if initial is None:
+            raw = self._run_at(left_r, right_r, net_size, timings)
+        else:
+            with _timed(timings, "motion"):
+                start = initial[0](left_r) if callable(initial[0]) else initial[0]
+            check_initial(start, initial[2], w, h)
+            raw = start, initial[1]
         if self.target_disparity is not None and initial is None:
             raw, net_size = self._second_pass(left_r, right_r, raw, net_size, timings)
             levels = pyramid(net_size, (w, h), preset.refine_pixels)

@@ -17,7 +17,6 @@ import cv2
 import numpy as np
 
 from .alignment import RowFit
-from .calibration import StereoCalibration
 from .cascade import budget_size, pyramid
 from .arguments import check_image_source
 from .estimator import DepthEstimator, ImageSource
@@ -133,12 +132,10 @@ class WarmStart:
         h, w = last.disparity.shape
         if key.size != (w, h) or left.shape[:2] != (h, w):
             return None
-        disparity = last.disparity
-        if self.motion:
-            calibration = self.estimator.calibration
-            now = (self.estimator.rectifier((w, h)).rectify(left, right)[0]
-                   if isinstance(calibration, StereoCalibration) else left)
-            disparity = follow_motion(last.rectified_left, now, disparity)
+        previous = last.rectified_left
+        # The flow runs on the rectified left view predict makes anyway, not on one rectified for it here.
+        disparity = ((lambda now: follow_motion(previous, now, last.disparity)) if self.motion
+                     else last.disparity)
         result = self.estimator.predict(left, right, rows=rows,
                                         initial=(disparity, key.confidence, self.levels(w, h)))
         if key.mean_confidence and result.confidence is not None:

@@ -167,3 +167,21 @@ def test_with_a_calibration_the_flow_is_taken_between_rectified_views(constant_m
     # rectified grid both results share.
     assert second.disparity.shape == first.rectified_left.shape[:2]
     np.testing.assert_array_equal(second.rectified_left, first.rectified_left)
+
+
+def test_a_warm_frame_rectifies_its_pair_once_and_flows_on_that_view(constant_model, toy_calibration, monkeypatch):
+    from rresm_infer import warm_start
+    from rresm_infer.rectification import StereoRectifier
+
+    estimator = DepthEstimator(constant_model, calibration=toy_calibration, min_network_side=0, align_rows=False,
+                               alignment_check=False)
+    left, right = (np.ascontiguousarray(v[:48, :64]) for v in shifted_pair(11.0))
+    warm = WarmStart(estimator, every=3)
+    first = warm.predict(left, right)
+    calls, flows = [], []
+    rectify, follow = StereoRectifier.rectify, warm_start.follow_motion
+    monkeypatch.setattr(StereoRectifier, "rectify", lambda self, a, b: calls.append(1) or rectify(self, a, b))
+    monkeypatch.setattr(warm_start, "follow_motion", lambda p, n, d: flows.append(n) or follow(p, n, d))
+    second = warm.predict(left, right)
+    assert second.source == "warm" and len(calls) == 1 and "motion" in second.timings
+    np.testing.assert_array_equal(flows[0], second.rectified_left)
