@@ -32,10 +32,10 @@ def test_json_structure(report):
     assert data["matmul_gflops"]["median"] > 0 and data["machine"]["physical_cores"] >= 1
     paths = {r["path"] for r in data["results"]}
     # The shipped graph carries the optimize rewrites already (the export applies them): no ort-fp32-opt row.
-    from rresm_infer.tools.benchmark import openvino_rows
+    from rresm_infer.tools.benchmark import openvino_preset_rows, openvino_rows
 
     assert paths == {"ort-fp32", "ort-fp32:previous", "balanced", "fast", "torch-fp32", "sgbm",
-                     *(name for _, name in openvino_rows())}
+                     *(name for _, name in openvino_rows()), *(name for _, name, _ in openvino_preset_rows())}
     assert {tuple(r["size"]) for r in data["results"]} == {(64, 96), (96, 128)}
     for r in data["results"]:
         assert set(r["stages_ms"]) == set(STAGES)
@@ -118,11 +118,11 @@ def _conv_transpose_model():
 
 
 def test_opt_row_only_for_a_graph_with_something_to_rewrite(tmp_path):
-    from rresm_infer.tools.benchmark import available_rows, openvino_rows
+    from rresm_infer.tools.benchmark import available_rows, openvino_preset_rows, openvino_rows
 
     plain = tmp_path / "plain.onnx"
     onnx.save(_conv_transpose_model(), str(plain))
-    ov = [name for _, name in openvino_rows()]
+    ov = [name for _, name in openvino_rows()] + [name for _, name, _ in openvino_preset_rows()]
     assert [r.name for r in available_rows(plain, None, (), tmp_path, 1)] == ["ort-fp32", "balanced", "fast",
                                                                             "ort-fp32-opt", *ov, "sgbm"]
 
@@ -141,7 +141,7 @@ def test_flops_count_a_subpixel_rewrite_as_its_conv_transpose():
 
 
 def test_each_int8_file_gets_its_own_row(tmp_path):
-    from rresm_infer.tools.benchmark import available_rows, openvino_rows
+    from rresm_infer.tools.benchmark import available_rows, openvino_preset_rows, openvino_rows
 
     model = Path(__file__).resolve().parents[1] / "models" / "rresm_default.onnx"
     a, b = tmp_path / "int8.onnx", tmp_path / "int8-ff.onnx"
@@ -149,7 +149,8 @@ def test_each_int8_file_gets_its_own_row(tmp_path):
     two = {r.name: r for r in available_rows(model, None, (a, b), tmp_path, 1)}
     ov = [name for _, name in openvino_rows()]
     ov_int8 = ["ov-int8"] if ov else []  # OpenVINO runs the int8 file too, right after its fp32 row
-    assert one == ["ort-fp32", "balanced", "fast", "ort-int8", *ov[:1], *ov_int8, *ov[1:], "sgbm"]  # nothing to optimise
+    presets = [name for _, name, _ in openvino_preset_rows()]  # nothing to optimise: no ort-fp32-opt row
+    assert one == ["ort-fp32", "balanced", "fast", "ort-int8", *ov[:1], *ov_int8, *ov[1:], *presets, "sgbm"]
     assert [n for n in two if n.startswith("ort-int8")] == ["ort-int8:int8", "ort-int8:int8-ff"]
     assert two["ort-int8:int8-ff"].model == str(b)
     if ov:
@@ -159,10 +160,10 @@ def test_each_int8_file_gets_its_own_row(tmp_path):
 def test_openvino_rows_follow_what_is_installed(monkeypatch):
     import sys
 
-    from rresm_infer.tools.benchmark import openvino_rows
+    from rresm_infer.tools.benchmark import openvino_preset_rows, openvino_rows
 
     monkeypatch.setitem(sys.modules, "openvino", None)  # import openvino now raises ImportError
-    assert openvino_rows() == []
+    assert openvino_rows() == [] and openvino_preset_rows() == []
     monkeypatch.undo()
     pytest.importorskip("openvino")
     assert openvino_rows()[0] == ("openvino", "ov-fp32")

@@ -19,6 +19,8 @@ Paths (rows), each through the same SDK pipeline (rectify -> align rows -> pre-p
                     ``"openvino-bf16"``; only where OpenVINO imports, bf16 only where the CPU supports it), from
                     ``<model stem>_openvino.onnx`` (the same weights exported --plain) where that file exists
   ov-int8           each --int8 file through OpenVINO (``providers="openvino"`` with that file as the model)
+  balanced-ov-bf16, fast-ov-bf16
+                    the presets with their network on OpenVINO bf16 (only where ov-bf16 runs)
   sgbm              OpenCV StereoSGBM 3-way, 192 disparities (classical reference; no network pre-processing)
 
 Method: all rows of one size are built first and warmed up, then timed round-robin (the starting row rotates each
@@ -361,10 +363,19 @@ def available_rows(model: Path, checkpoint: Path | None, int8: tuple[Path, ...],
         if kind == "openvino":  # OpenVINO runs the QDQ files too (its own int8 kernels, f32 between them)
             rows += [RowSpec("ov-int8" if len(int8) == 1 else f"ov-int8:{path.stem}", kind, str(path),
                              threads=threads) for path in int8]
+    rows += [RowSpec(name, kind, str(model), threads=threads, preset=preset) for kind, name, preset in
+             openvino_preset_rows()]
     if checkpoint is not None and _torch_version() is not None:
         rows.append(RowSpec("torch-fp32", "torch", str(model), str(checkpoint), threads=threads))
     rows.append(RowSpec("sgbm", "sgbm"))
     return rows
+
+
+def openvino_preset_rows() -> list[tuple[str, str, str]]:
+    """(provider, row name, preset) of the presets with their network on OpenVINO bf16, where this machine runs
+    bf16: the network is most of a preset's time, and bf16 its fastest CPU path."""
+    return [(kind, f"{preset}-{name}", preset) for kind, name in openvino_rows() if kind == "openvino-bf16"
+            for preset in ("balanced", "fast")]
 
 
 def openvino_rows() -> list[tuple[str, str]]:
