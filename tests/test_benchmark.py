@@ -150,9 +150,11 @@ def test_each_int8_file_gets_its_own_row(tmp_path):
     ov = [name for _, name in openvino_rows()]
     ov_int8 = ["ov-int8"] if ov else []  # OpenVINO runs the int8 file too, right after its fp32 row
     presets = [name for _, name, _ in openvino_preset_rows()]  # nothing to optimise: no ort-fp32-opt row
-    assert one == ["ort-fp32", "balanced", "fast", "ort-int8", *ov[:1], *ov_int8, *ov[1:], *presets, "sgbm"]
+    assert one == ["ort-fp32", "balanced", "fast", "ort-int8", "balanced-int8", "fast-int8", *ov[:1], *ov_int8,
+                   *ov[1:], *presets, "sgbm"]
     assert [n for n in two if n.startswith("ort-int8")] == ["ort-int8:int8", "ort-int8:int8-ff"]
     assert two["ort-int8:int8-ff"].model == str(b)
+    assert (two["fast-int8:int8-ff"].model, two["fast-int8:int8-ff"].preset) == (str(b), "fast")
     if ov:
         assert two["ov-int8:int8-ff"].model == str(b) and two["ov-int8:int8-ff"].kind == "openvino"
 

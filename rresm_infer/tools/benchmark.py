@@ -18,6 +18,8 @@ Paths (rows), each through the same SDK pipeline (rectify -> align rows -> pre-p
   ov-fp32, ov-bf16  the model through OpenVINO's CPU runtime in f32 and bf16 (``providers="openvino"`` and
                     ``"openvino-bf16"``; only where OpenVINO imports, bf16 only where the CPU supports it), from
                     ``<model stem>_openvino.onnx`` (the same weights exported --plain) where that file exists
+  balanced-int8, fast-int8
+                    the presets with their network in each --int8 file (``balanced-int8:<file stem>`` for several)
   ov-int8           each --int8 file through OpenVINO (``providers="openvino"`` with that file as the model)
   balanced-ov-bf16, fast-ov-bf16
                     the presets with their network on OpenVINO bf16 (only where ov-bf16 runs)
@@ -356,6 +358,8 @@ def available_rows(model: Path, checkpoint: Path | None, int8: tuple[Path, ...],
     for path in int8:  # several int8 variants (e.g. with more layers kept float) each get their own row
         name = "ort-int8" if len(int8) == 1 else f"ort-int8:{path.stem}"
         rows.append(RowSpec(name, "onnx", str(path), threads=threads))
+        rows += [RowSpec(f"{preset}-{name[4:]}", "onnx", str(path), threads=threads, preset=preset)
+                 for preset in ("balanced", "fast")]
     # OpenVINO runs the graph exported for it (export_onnx --plain, <stem>_openvino.onnx) where one lies beside.
     ov_model = model.with_name(f"{model.stem}_openvino.onnx")
     for kind, name in openvino_rows():
