@@ -49,8 +49,11 @@ PRESETS: dict[str, Preset] = {
     "full": Preset(None),
 }
 DEFAULT_PRESET = "balanced"
-# What a latency budget chooses among, fastest first: the presets and the network sizes between them.
-LATENCY_LADDER: tuple[Preset, ...] = (PRESETS["fast"], Preset(320 * 256, snap_pixels=SNAP_MAX_PIXELS),
+# What a latency budget chooses among, fastest first: the presets and the network sizes between them. The second
+# rung fills the gap between fast and 320 x 256 at 1280 x 1024 (about 1.5x and 2.2x fast's time there; at 1280 x 1024
+# on the endoscopic look it has 0.63x fast's EPE: docs/speed.md).
+LATENCY_LADDER: tuple[Preset, ...] = (PRESETS["fast"], Preset(256 * 205, 480 * 384),
+                                      Preset(320 * 256, snap_pixels=SNAP_MAX_PIXELS),
                                       Preset(448 * 360, snap_pixels=SNAP_MAX_PIXELS), PRESETS["balanced"],
                                       Preset(640 * 512, snap_pixels=SNAP_MAX_PIXELS), PRESETS["full"])
 # The cascade's levels use an 11 x 11 window, where the graph's (at the network's resolution) is 15 x 15: on the

@@ -130,3 +130,15 @@ def test_the_command_reports_its_preset_and_refuses_two_speed_options(constant_m
     both = run_cli(str(left), str(left), "--model", str(constant_model), "--preset", "fast", "--scale", "0.5")
     assert both.returncode == 2
     assert both.stderr.strip().count("\n") == 0 and "--preset and --scale" in both.stderr
+
+
+def test_the_latency_ladder_climbs():
+    """Each rung runs a network at least as large as the one before and refines at least as high, so the first rung
+    over the budget ends the search: the rungs after it would be slower still."""
+    ladder = cascade.LATENCY_LADDER
+    big = 10 ** 12  # None: the input's own size
+    for lower, higher in zip(ladder, ladder[1:]):
+        assert (lower.network_pixels or big) <= (higher.network_pixels or big)
+        assert (lower.refine_pixels or big) <= (higher.refine_pixels or big)
+    assert ladder[0] == cascade.PRESETS["fast"] and cascade.PRESETS["balanced"] in ladder
+    assert ladder[-1] == cascade.PRESETS["full"]
