@@ -285,6 +285,44 @@ def test_the_command_and_its_ray_module_import_no_ray_until_asked():
     assert done.stdout.strip() == "[]"
 
 
+@pytest.fixture
+def cluster(tmp_path):
+    """A Ray head of 2 CPUs started as a cluster's is (``ray start --head``), its host:port; stopped after."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ray_cli = Path(sys.executable).with_name("ray")
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    started = subprocess.run([str(ray_cli), "start", "--head", "--port", str(port), "--num-cpus", "2",
+                              "--include-dashboard", "false", "--disable-usage-stats"],
+                             capture_output=True, text=True, timeout=RUN_TIMEOUT_S, env=env)
+    assert started.returncode == 0, started.stderr
+    try:
+        yield f"127.0.0.1:{port}"
+    finally:
+        subprocess.run([str(ray_cli), "stop", "--force"], capture_output=True, timeout=RUN_TIMEOUT_S, env=env)
+
+
+@needs_ray
+def test_a_job_joins_a_running_cluster_and_fits_itself_to_it(pairs, serial, cluster, tmp_path):
+    out = tmp_path / "out"
+    done = run(pairs / "left", pairs / "right", *GEOMETRY, "--ray-address", cluster, "--workers", "2",
+               "--threads-per-worker", "1", "--json", "-o", out)
+    assert done.returncode == 0, done.stderr
+    doc = json.loads(done.stdout)
+    assert doc["ray"]["address"] == cluster and doc["ray"]["workers"] == 2 and len(doc["pairs"]) == PAIRS
+    assert_same_as_serial(out, serial)
+    # The cluster has 2 CPUs: 3 one-thread workers are refused before any pair runs, not left waiting for room.
+    done = run(pairs / "left", pairs / "right", *GEOMETRY, "--ray-address", cluster, "--workers", "3",
+               "--threads-per-worker", "1", "-o", tmp_path / "three")
+    assert done.returncode == 2
+    assert done.stderr.splitlines() == [f"rresm-infer: error: Ray at {cluster} has 2 CPUs, 3 workers need 3; give "
+                                        "fewer --workers or --threads-per-worker"]
+    assert not (tmp_path / "three").exists() or not any((tmp_path / "three").glob("*.png"))
+
+
 @needs_ray
 def test_an_address_nothing_listens_on_is_one_line_at_once(pairs, tmp_path):
     import socket
