@@ -34,7 +34,7 @@ from .memory import check_aspect, check_fits_in_memory
 from .network import resize_confidence, run_network, to_network
 from .padding import (MAX_DISPARITY_ENLARGEMENT, MAX_UPSCALE, disparity_enlargement, network_size, pad_to_multiple,
                       padding_for, resize_disparity, unpad)
-from .range_check import beyond_range, beyond_range_warning, probe_size, range_symptom
+from .range_check import beyond_range, beyond_range_warning, matched_better, probe_size, range_symptom
 from .rectification import MAX_CACHED_RECTIFIERS, StereoRectifier
 from .result import StereoResult, frozen
 from .session import default_model_path, open_session
@@ -352,7 +352,8 @@ class DepthEstimator:
         beyond_fraction = None
         if self.range_check and confidence is not None and range_symptom(disparity, confidence, content, max_disp,
                                                                          self.min_confidence):
-            beyond_fraction = self._beyond_range(left_r, right_r, net_size, max_disp, valid, warnings, timings)
+            beyond_fraction = self._beyond_range(left_r, right_r, disparity, net_size, max_disp, valid, warnings,
+                                                 timings)
         with _timed(timings, "depth"):
             focal, baseline, doffs, Q = self._geometry(rect, w, h)
             depth = None
@@ -386,18 +387,23 @@ class DepthEstimator:
             _rectifier=rect,
         )
 
-    def _beyond_range(self, left: np.ndarray, right: np.ndarray, net_size: tuple[int, int], max_disp: float,
-                      valid: np.ndarray, warnings: list[str], timings: dict[str, float]) -> float | None:
-        """Runs the smaller probe pass (``range_check.py``), takes what it puts beyond ``max_disp`` (input px) out
-        of ``valid`` in place with a warning, and gives that share of the frame; None where no probe fits."""
+    def _beyond_range(self, left: np.ndarray, right: np.ndarray, disparity: np.ndarray, net_size: tuple[int, int],
+                      max_disp: float, valid: np.ndarray, warnings: list[str],
+                      timings: dict[str, float]) -> float | None:
+        """Runs the smaller probe pass (``range_check.py``), takes what it puts beyond ``max_disp`` (input px), and
+        matches the views better at than the first pass's ``disparity``, out of ``valid`` in place with a warning,
+        and gives that share of the frame; None where no probe fits."""
         size = probe_size(net_size)
         if size is None:
             return None
         with _timed(timings, "range_check"):
             probe = self._input_resolution(self._run_at(left, right, size, {}), (left.shape[1], left.shape[0]))
             beyond = beyond_range(probe[0], probe[1], max_disp, self.min_confidence)  # type: ignore[arg-type]
+            beyond = matched_better(beyond, probe[0], disparity, left, right, self.color_order)
             valid &= ~beyond
-        message = beyond_range_warning(beyond, probe[0], max_disp)
+        width = left.shape[1]
+        enlargement = network_size(width, left.shape[0], 1.0, self.min_network_side)[0] / width
+        message = beyond_range_warning(beyond, probe[0], max_disp, net_size[0] / width, enlargement)
         if message is not None:
             warnings.append(message)
         return float(beyond.mean())

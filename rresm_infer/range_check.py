@@ -12,6 +12,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .photometric import RefinementSettings, zero_mean_grey
+
 # The symptoms: over this share of the content under min_confidence ...
 LOW_CONFIDENCE_SHARE = 0.15
 # ... or over this share at TOP_OF_RANGE of the range or above.
@@ -63,11 +65,63 @@ def beyond_range(probe_disparity: np.ndarray, probe_confidence: np.ndarray, max_
     return keep[labels]
 
 
-def beyond_range_warning(beyond: np.ndarray, probe_disparity: np.ndarray, max_disparity: float) -> str | None:
+def matched_better(candidate: np.ndarray, probe_disparity: np.ndarray, disparity: np.ndarray, left: np.ndarray,
+                   right: np.ndarray, color_order: str = "BGR") -> np.ndarray:
+    """The regions of ``candidate`` (bool H x W) where the probe's disparity matches the rectified views better than
+    the first pass's: their windowed mean absolute difference, zero-mean grey, as the photometric refinement takes
+    it, lower at the median of the region's pixels that both read inside the right view.
+
+    The probe at a quarter of the size is sometimes as confidently wrong as the first pass beyond its range (a
+    patch at twice the disparity, a repetition of the texture); the views themselves say which of the two is right.
+    """
+    if not candidate.any():
+        return candidate
+    settings = RefinementSettings()
+    gl, gr = (zero_mean_grey(v, settings, color_order) for v in (left, right))
+    probe_cost, first_cost = (_matching_cost(gl, gr, d, settings.window) for d in (probe_disparity, disparity))
+    count, labels = cv2.connectedComponents(candidate.astype(np.uint8), connectivity=8)
+    keep = np.zeros(count, bool)
+    for region in range(1, count):
+        inside = labels == region
+        both = inside & np.isfinite(probe_cost) & np.isfinite(first_cost)
+        # Where only the probe's match leaves the view, nothing can be compared: its region stays beyond.
+        keep[region] = not both.any() or float(np.median(probe_cost[both])) < float(np.median(first_cost[both]))
+    return keep[labels]
+
+
+def _matching_cost(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, window: int) -> np.ndarray:
+    """Windowed mean |left - right at x - d| over the window's pixels that read inside the right view (float32
+    H x W), NaN where x - d itself leaves it. (A NaN inside cv2.blur's running sums would spread along the row.)"""
+    h, w = disparity.shape
+    xs = np.arange(w, dtype=np.float32)[None, :] - disparity.astype(np.float32)
+    ys = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w))
+    warped = cv2.remap(right, xs, np.ascontiguousarray(ys), cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    inside = ((xs >= 0) & (xs <= w - 1)).astype(np.float32)
+    share = cv2.blur(inside, (window, window))
+    cost = cv2.blur(np.abs(left - warped) * inside, (window, window)) / np.maximum(share, 1e-6)
+    cost[inside == 0] = np.nan
+    return cost
+
+
+def reaching_scale(disparity: np.ndarray, max_disparity: float, network_share: float, enlargement: float) -> float:
+    """The ``scale=`` whose network puts ``disparity`` (input px: the pixels beyond the range) at most a tenth of
+    the range under TOP_OF_RANGE, so that they do not set off this check again. The range is ``max_disparity``
+    input px where the network is ``network_share`` of the input's width; ``scale`` multiplies the width after
+    ``min_network_side``'s ``enlargement`` (``padding.network_size``)."""
+    model_range = max_disparity * network_share  # the network's own pixels
+    share = (TOP_OF_RANGE - 0.1) * model_range / float(np.percentile(disparity, 90))
+    return max(0.05, min(1.0, share / enlargement))
+
+
+def beyond_range_warning(beyond: np.ndarray, probe_disparity: np.ndarray, max_disparity: float,
+                         network_share: float = 1.0, enlargement: float = 1.0) -> str | None:
+    """The one-line warning for the pixels ``beyond`` the range, None where there are none; it names the scale that
+    reaches them (:func:`reaching_scale`)."""
     count = int(np.count_nonzero(beyond))
     if count == 0:
         return None
-    median = float(np.median(probe_disparity[beyond]))
+    seen = probe_disparity[beyond]
+    scale = reaching_scale(seen, max_disparity, network_share, enlargement)
     return (f"{count} pixels ({count / beyond.size:.1%}) lie beyond the network's {max_disparity:.0f} px range "
-            f"(a pass at a smaller size puts them near {median:.0f} px): not valid; the scene is too close for this "
-            "baseline at this size")
+            f"(a pass at a smaller size puts them near {float(np.median(seen)):.0f} px): not valid; the scene is too "
+            f"close for this baseline at this size (scale={scale:.2f}, --scale {scale:.2f}, reaches them)")

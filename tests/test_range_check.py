@@ -7,6 +7,7 @@ with confidence 0.84, and no warning fired.
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -56,6 +57,47 @@ def test_a_plane_beyond_the_range_has_no_wrong_valid_pixel(estimators):
     assert wrong_valid(result, 250.0) == 0
     assert result.beyond_range_fraction > 0.5 and "range_check" in result.timings
     assert sum(BEYOND in w for w in result.warnings) == 1
+    # The warning names the scale whose network reaches 250 px, and at that scale the plane is found, not dropped.
+    # The model enlarges a 384 px tall input to its min_network_side (512) before the scale: 192 px put 250 at 0.8
+    # of the range at a network of 0.614 of the input's width, a scale of 0.614 * 384 / 512 = 0.46.
+    warning = next(w for w in result.warnings if BEYOND in w)
+    scale = float(re.search(r"scale=(\d\.\d\d)", warning).group(1))
+    assert 0.40 <= scale <= 0.8 * 192 / 250 * 384 / 512
+    reached = DepthEstimator(focal_px=1000.0, baseline_mm=5.0, scale=scale).predict(left, right)
+    matchable = np.arange(W)[None, :] >= 254
+    assert reached.beyond_range_fraction in (None, 0.0)
+    assert np.mean(reached.valid[:, 254:]) > 0.8 and wrong_valid(reached, 250.0) < 0.01 * matchable.sum() * H
+
+
+def test_a_plane_just_inside_the_range_keeps_its_pixels():
+    """A plane at 0.88 of the range (244 of 277 px, the network at 444 x 266): the probe at a quarter of that size
+    put a fifth of it at about 450 px, confidently, and the check took 21 % of the plane's right pixels out of
+    ``valid``. The views match far better at the first pass's 244 px, so the plane stays."""
+    left, right = plane(244.0, seed=1)
+    on = DepthEstimator(focal_px=1000.0, baseline_mm=5.0, scale=0.52).predict(left, right)
+    off = DepthEstimator(focal_px=1000.0, baseline_mm=5.0, scale=0.52, range_check=False).predict(left, right)
+    assert on.network_size == (444, 266) and "range_check" in on.timings  # the symptom fired and the probe ran
+    right_pixels = off.valid & (np.arange(W)[None, :] >= 248) & (np.abs(off.disparity - 244.0) <= 3)
+    assert right_pixels.sum() > 0.5 * H * W
+    assert np.count_nonzero(right_pixels & ~on.valid) < 0.001 * right_pixels.sum()
+
+
+def test_matched_better_keeps_the_regions_the_views_agree_with():
+    """Two candidate regions on a plane at 30 px: where the probe says 30 (the first pass 12) the region is beyond
+    the first pass; where it says 60 (the first pass 30) it is not; a region whose probe match leaves the view
+    cannot be compared and stays."""
+    from rresm_infer.range_check import matched_better
+
+    left, right = plane(30.0)
+    first = np.full((H, W), 30.0, np.float32)
+    probe = np.full((H, W), 30.0, np.float32)
+    first[:, 100:200] = 12.0
+    probe[:, 300:400] = 60.0
+    probe[:, 0:20] = 60.0
+    candidate = np.zeros((H, W), bool)
+    candidate[:, 100:200] = candidate[:, 300:400] = candidate[:, 0:20] = True
+    kept = matched_better(candidate, probe, first, left, right)
+    assert kept[:, 100:200].all() and not kept[:, 300:400].any() and kept[:, 0:20].all()
 
 
 @pytest.mark.parametrize("d", [40.0, 150.0])
