@@ -390,9 +390,9 @@ class DepthEstimator:
     def _beyond_range(self, left: np.ndarray, right: np.ndarray, disparity: np.ndarray, net_size: tuple[int, int],
                       max_disp: float, valid: np.ndarray, warnings: list[str],
                       timings: dict[str, float]) -> float | None:
-        """Runs the smaller probe pass (``range_check.py``), takes what it puts beyond ``max_disp`` (input px), and
-        matches the views better at than the first pass's ``disparity``, out of ``valid`` in place with a warning,
-        and gives that share of the frame; None where no probe fits."""
+        """Runs the smaller probe pass (``range_check.py``) and takes out of ``valid`` (in place, with a warning) what
+        it puts beyond ``max_disp`` (input px), where the views match its disparity better than the first pass's
+        ``disparity``; gives that share of the frame, None where no probe fits."""
         size = probe_size(net_size)
         if size is None:
             return None
