@@ -137,11 +137,14 @@ def _shared_pool(workers: int) -> ThreadPoolExecutor:
         return _pools[workers]
 
 
-def _box(x: np.ndarray, size: int) -> np.ndarray:
-    """size x size mean with replicated borders (the graph's BoxMean)."""
+def _box(x: np.ndarray, size: int, out: np.ndarray | None = None) -> np.ndarray:
+    """size x size mean with replicated borders (the graph's BoxMean), into ``out`` where given."""
     if size == 1:
-        return x
-    return cv2.blur(x, (size, size), borderType=cv2.BORDER_REPLICATE)
+        if out is None:
+            return x
+        out[...] = x
+        return out
+    return cv2.blur(x, (size, size), dst=out, borderType=cv2.BORDER_REPLICATE)
 
 
 def _refine_rows(gl: np.ndarray, gr: np.ndarray, d: np.ndarray,
@@ -164,18 +167,28 @@ def _refine_rows(gl: np.ndarray, gr: np.ndarray, d: np.ndarray,
     # taps[k] is the right view at column floor(x) - k; reading at x - j interpolates between taps j and j - 1.
     taps = {k: flat.take(base - k) for k in range(-r - 2, r + 2)}
     centred = np.empty((2 * r + 3, h, w), dtype=np.float32)  # offsets -r-1..r+1: one beyond either end
+    # In place, into buffers made once: each temporary of K x h x w floats is a pass over memory the arithmetic
+    # does not need (the same operations in the same order as the graph's).
+    warped = np.empty((h, w), dtype=np.float32)
     for i, j in enumerate(range(-r - 1, r + 2)):
-        warped = taps[j] + (taps[j - 1] - taps[j]) * t
-        centred[i] = _box(np.abs(gl - warped), s.window)
+        np.subtract(taps[j - 1], taps[j], out=warped)
+        warped *= t
+        warped += taps[j]
+        np.subtract(gl, warped, out=warped)
+        np.abs(warped, out=warped)
+        _box(warped, s.window, out=centred[i])
     texture = _box(np.abs(gl), s.window)
     if s.shift > 1:
         # Erosion is the least over the window centres; its default border never wins, as MaxPool's padding.
         kernel = np.ones((s.shift, s.shift), np.uint8)
-        cost = np.stack([cv2.erode(c, kernel) for c in centred])
+        cost = np.empty_like(centred)
+        for c, out in zip(centred, cost):
+            cv2.erode(c, kernel, dst=out)
     else:
         cost = centred
     c0, c1, c2 = cost[:-2], cost[1:-1], cost[2:]  # K x h x w each: every offset's cost and its neighbours'
-    curvature = c0 - 2.0 * c1
+    curvature = c1 * -2.0
+    curvature += c0
     curvature += c2
     np.maximum(curvature, s.floor, out=curvature)
     vertex = c0 - c2
@@ -184,11 +197,17 @@ def _refine_rows(gl: np.ndarray, gr: np.ndarray, d: np.ndarray,
     np.clip(vertex, -0.5, 0.5, out=vertex)
     lowest = c1.min(axis=0)
     scale = s.temperature * (c1.mean(axis=0) - lowest) + s.floor
-    weights = np.exp((lowest - c1) / scale)  # exponents <= 0: nothing overflows
+    weights = np.subtract(lowest, c1, out=curvature)  # curvature is spent
+    weights /= scale
+    np.exp(weights, out=weights)  # exponents <= 0: nothing overflows
     total = weights.sum(axis=0)
-    offsets = np.arange(-r, r + 1, dtype=np.float32)[:, None, None]
-    moved = (weights * (offsets + vertex)).sum(axis=0) / total
-    residual = (weights * centred[1:-1]).sum(axis=0) / total
+    vertex += np.arange(-r, r + 1, dtype=np.float32)[:, None, None]  # each offset plus its parabola's vertex
+    vertex *= weights
+    moved = vertex.sum(axis=0)
+    moved /= total
+    weights *= centred[1:-1]
+    residual = weights.sum(axis=0)
+    residual /= total
     ratio = residual / (texture + s.texture_floor)
     # The exponent is capped where exp would overflow float32; the agreement there is 0 to float precision.
     agreement = 1.0 / (1.0 + np.exp(np.minimum((ratio - s.agreement_centre) / s.agreement_width, 80.0)))
