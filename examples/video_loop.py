@@ -45,7 +45,7 @@ def main() -> int:
                    help="speed preset (default: the estimator's, balanced)")
     p.add_argument("--latency-ms", type=float, default=None, help="instead of --preset: a time budget per frame")
     p.add_argument("--warm-start", type=int, default=None, metavar="K",
-                   help="the network on every K-th frame, the previous disparity refined between (docs/speed.md)")
+                   help="the network on every K-th frame, its disparity refined on the frames between (docs/speed.md)")
     p.add_argument("--demo", type=int, default=0, metavar="N", help="play an N-frame clip made from the sample")
     args = p.parse_args()
     if not args.demo and len(args.video) not in (1, 2):

@@ -330,8 +330,9 @@ ESTIMATOR_OPTIONS = (
 # Video commands (rresm-infer on a video, rresm-stream): the network on every K-th frame, warm frames between.
 WARM_START_OPTION = click.option(
     "--warm-start", type=click.IntRange(min=1), default=None, metavar="K",
-    help="Video: run the network on at least every K-th frame and refine the previous frame's disparity on the "
-         "frames between (faster, less exact: docs/speed.md); also when a refined frame's confidence drops.  "
+    help="Video: run the network on at least every K-th frame and refine its disparity, moved along the optical "
+         "flow, on the frames between (faster, less exact: docs/speed.md); also when a refined frame's confidence "
+         "drops.  "
          "[default: the network on every frame]")
 
 

@@ -1,8 +1,11 @@
-"""Warm start for video: between network passes, the previous frame's disparity refined against the new pair.
+"""Warm start for video: between network passes, the last network pass's disparity refined against the new pair.
 
-Consecutive frames of an endoscope see nearly the same surface a little further on, so the last disparity, moved
-along the optical flow between the two left views, is already close to the next one, and the cascade's refinement
-(``cascade.refine_up``) brings a close disparity to the images themselves at a fraction of the network's time.
+Consecutive frames of an endoscope see nearly the same surface a little further on, so the last network pass's
+disparity, moved along the optical flow from its left view to the new one, is already close to the new frame's, and
+the cascade's refinement (``cascade.refine_up``) brings a close disparity to the images themselves at a fraction of
+the network's time. Each warm frame starts from the network pass, not from the warm frame before it: refined again
+and again, a disparity's sub-pixel noise wanders (docs/speed.md). A depth change since the pass beyond the
+refinement's reach shows as disagreement, as a cut does.
 What it cannot follow (a cut to another scene) shows as photometric disagreement: the frame's mean confidence
 falls, and then the network runs on that frame after all. Slower errors (drift at moving edges) do not show there,
 so the network also runs every ``every`` frames.
@@ -36,8 +39,8 @@ DEFAULT_START_SCALE = 1.0
 
 def follow_motion(previous_left: np.ndarray, left: np.ndarray, disparity: np.ndarray) -> np.ndarray:
     """``disparity`` (on ``previous_left``'s pixels) moved onto ``left``'s by the optical flow between the two
-    rectified left views (OpenCV's DIS, its fast preset): each pixel takes the disparity of the point it saw a
-    frame ago, so that edges that moved (an instrument over tissue) are where the refinement looks."""
+    rectified left views (OpenCV's DIS, its fast preset): each pixel takes the disparity of the point it saw in the
+    earlier frame, so that edges that moved (an instrument over tissue) are where the refinement looks."""
     grey = [cv2.cvtColor(v, cv2.COLOR_BGR2GRAY) if v.ndim == 3 else v for v in (left, previous_left)]
     flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST).calc(*grey, None)
     h, w = disparity.shape
@@ -51,6 +54,8 @@ class _Keyframe:
     size: tuple[int, int]  # (width, height) of the input
     confidence: np.ndarray | None  # the network pass's confidence at input size
     mean_confidence: float | None
+    disparity: np.ndarray  # the network pass's, which every warm frame after it moves and refines
+    rectified_left: np.ndarray  # its left view, where each warm frame's optical flow starts
 
 
 class WarmStart:
@@ -63,8 +68,8 @@ class WarmStart:
         trigger: a warm frame whose mean confidence is below this share of the last network pass's is run
             through the network instead; 0: never (only ``every``). Graphs without a confidence output: never.
         start_scale: the first warm level, as a fraction of the cascade's largest level, in (0, 1].
-        motion: move the last disparity along the optical flow between the frames first (:func:`follow_motion`;
-            about 10 ms at 640 x 512); False: take it where it was.
+        motion: move the last network pass's disparity along the optical flow from its frame to this one first
+            (:func:`follow_motion`; about 10 ms at 640 x 512); False: take it where it was.
 
     A warm frame's confidence is the last network pass's times the frame's own photometric agreement. Frames must
     come in order; a frame of another size, or :meth:`reset`, starts again with the network. One video at a time:
@@ -85,7 +90,6 @@ class WarmStart:
         self.start_scale = float(start_scale)
         self.motion = bool(motion)
         self._keyframe: _Keyframe | None = None
-        self._last: StereoResult | None = None
         self._since_network = 0
         self._lock = threading.Lock()
         self.network_passes = 0
@@ -96,7 +100,7 @@ class WarmStart:
     def reset(self) -> None:
         """Forget the last frame: the next runs the network."""
         with self._lock:
-            self._keyframe, self._last = None, None
+            self._keyframe = None
 
     def levels(self, width: int, height: int) -> tuple[tuple[int, int], ...]:
         """(width, height) of the levels a warm frame of this input size refines at, coarsest first: the
@@ -120,22 +124,20 @@ class WarmStart:
             result = self._warm(left, right, rows)
             if result is None:
                 result = self._network(left, right, rows)
-            self._last = result
             return result
 
     def _warm(self, left: np.ndarray, right: np.ndarray, rows: RowFit | None) -> StereoResult | None:
-        """The frame refined from the last one, or None where the network must run (no last frame of this size,
-        ``every`` reached, or the refined frame's confidence fell under the trigger)."""
-        key, last = self._keyframe, self._last
-        if key is None or last is None or self._since_network + 1 >= self.every:
+        """The frame refined from the last network pass, or None where the network must run (no pass at this
+        size, ``every`` reached, or the refined frame's confidence fell under the trigger)."""
+        key = self._keyframe
+        if key is None or self._since_network + 1 >= self.every:
             return None
-        h, w = last.disparity.shape
-        if key.size != (w, h) or left.shape[:2] != (h, w):
+        w, h = key.size
+        if left.shape[:2] != (h, w):
             return None
-        previous = last.rectified_left
         # The flow runs on the rectified left view predict makes anyway, not on one rectified for it here.
-        disparity = ((lambda now: follow_motion(previous, now, last.disparity)) if self.motion
-                     else last.disparity)
+        disparity = ((lambda now: follow_motion(key.rectified_left, now, key.disparity)) if self.motion
+                     else key.disparity)
         result = self.estimator.predict(left, right, rows=rows,
                                         initial=(disparity, key.confidence, self.levels(w, h)))
         if key.mean_confidence and result.confidence is not None:
@@ -153,7 +155,7 @@ class WarmStart:
         result = self.estimator.predict(left, right, rows=rows)
         h, w = result.disparity.shape
         mean = None if result.confidence is None else float(result.confidence.mean())
-        self._keyframe = _Keyframe((w, h), result.confidence, mean)
+        self._keyframe = _Keyframe((w, h), result.confidence, mean, result.disparity, result.rectified_left)
         self._since_network = 0
         self.network_passes += 1
         return result

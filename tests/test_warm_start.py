@@ -1,4 +1,4 @@
-"""Warm start for video (rresm_infer/warm_start.py): refinement from the last frame, K, the trigger, reporting."""
+"""Warm start for video (rresm_infer/warm_start.py): refinement from the last network pass, K, the trigger, reporting."""
 import json
 import subprocess
 import sys
@@ -40,19 +40,26 @@ def toy(constant_model):
     return DepthEstimator(constant_model, min_network_side=0, align_rows=False, alignment_check=False)
 
 
-def test_warm_frames_follow_the_scene_beyond_the_refinement_radius(toy):
-    # Each frame moves 3 px further: within the refinement's +-4 px of the last frame, while the network's
-    # 10 px falls ever further behind (the exact disparity is known: 13, 16, 19 px).
+def test_warm_frames_start_from_the_network_pass(toy, monkeypatch):
+    # The toy network gives 10 px wherever the truth is. A frame at 13 px is within the refinement's +-4 px of it
+    # and comes out warm at 13, and so does the next: each warm frame moves and refines the network pass's own
+    # disparity, not the warm frame's before it (refined again and again, that one's sub-pixel noise wanders). A
+    # frame 9 px away from the pass is beyond its reach: it stays near the pass (+4 px at most).
+    from rresm_infer import warm_start
+
+    starts = []
+    follow = warm_start.follow_motion
+    monkeypatch.setattr(warm_start, "follow_motion", lambda p, n, d: starts.append((p, d)) or follow(p, n, d))
     warm = WarmStart(toy, every=100, trigger=0.0)
-    shifts = (13.0, 16.0, 19.0)
-    results = [warm.predict(*shifted_pair(0.0 + 10.0))] + [warm.predict(*shifted_pair(s)) for s in shifts]
-    assert [r.source for r in results] == ["network", "warm", "warm", "warm"]
-    for result, shift in zip(results[1:], shifts):
-        assert abs(float(np.median(interior(result.disparity))) - shift) < 0.05
-        assert float(np.mean(np.abs(interior(result.disparity) - shift))) < 0.15
-    network = toy.predict(*shifted_pair(19.0))
-    assert network.source == "network"
-    assert abs(float(np.median(network.disparity)) - 19.0) > 8.0  # what the network alone gives
+    first = warm.predict(*shifted_pair(10.0))
+    warm_frames = [warm.predict(*shifted_pair(13.0)) for _ in range(2)]
+    assert [r.source for r in [first, *warm_frames]] == ["network", "warm", "warm"]
+    for result in warm_frames:
+        assert abs(float(np.median(interior(result.disparity))) - 13.0) < 0.05
+        assert float(np.mean(np.abs(interior(result.disparity) - 13.0))) < 0.15
+    assert len(starts) == 2 and all(p is first.rectified_left and d is first.disparity for p, d in starts)
+    far = warm.predict(*shifted_pair(19.0))
+    assert far.source == "warm" and float(np.median(interior(far.disparity))) < 14.5
 
 
 def test_every_k_frames_runs_the_network(toy):
