@@ -157,7 +157,8 @@ class LiveDepth:
         reuse_rows: apply the first pair's row fit (``result.rows``) to every later pair of its size instead of
             fitting again: the rows' offset belongs to the cameras and their calibration, not to the scene.
         warm_start: the network on at least every this many computed pairs, the pairs between refined from the
-            last one's disparity (``warm_start.WarmStart``; ``result.source``); None: the network on every pair.
+            last network pass's disparity (``warm_start.WarmStart``; ``result.source``); None: the network on
+            every pair.
             Pairs are computed newest first, so a slow estimator's consecutive pairs lie further apart.
     """
 

@@ -69,7 +69,7 @@ def matched_better(candidate: np.ndarray, probe_disparity: np.ndarray, disparity
                    right: np.ndarray, color_order: str = "BGR") -> np.ndarray:
     """The regions of ``candidate`` (bool H x W) where the probe's disparity matches the rectified views better than
     the first pass's: their windowed mean absolute difference, zero-mean grey, as the photometric refinement takes
-    it, lower at the median of the region's pixels that both read inside the right view.
+    it, lower at most of the region's pixels that both read inside the right view.
 
     The probe at a quarter of the size is sometimes as confidently wrong as the first pass beyond its range (a
     patch at twice the disparity, a repetition of the texture); the views themselves say which of the two is right.
@@ -80,12 +80,13 @@ def matched_better(candidate: np.ndarray, probe_disparity: np.ndarray, disparity
     gl, gr = (zero_mean_grey(v, settings, color_order) for v in (left, right))
     probe_cost, first_cost = (_matching_cost(gl, gr, d, settings.window) for d in (probe_disparity, disparity))
     count, labels = cv2.connectedComponents(candidate.astype(np.uint8), connectivity=8)
-    keep = np.zeros(count, bool)
-    for region in range(1, count):
-        inside = labels == region
-        both = inside & np.isfinite(probe_cost) & np.isfinite(first_cost)
-        # Where only the probe's match leaves the view, nothing can be compared: its region stays beyond.
-        keep[region] = not both.any() or float(np.median(probe_cost[both])) < float(np.median(first_cost[both]))
+    both = np.isfinite(probe_cost) & np.isfinite(first_cost)  # NaN compares False: the pixel is not counted
+    # Per region at once (a noisy probe makes hundreds): how many of its pixels compare, how many the probe wins.
+    compared = np.bincount(labels[both], minlength=count)
+    won = np.bincount(labels[both & (probe_cost < first_cost)], minlength=count)
+    # Where only the probe's match leaves the view, nothing can be compared: its region stays beyond.
+    keep = (compared == 0) | (2 * won > compared)
+    keep[0] = False
     return keep[labels]
 
 

@@ -4,8 +4,8 @@ Consecutive frames of an endoscope see nearly the same surface a little further 
 disparity, moved along the optical flow from its left view to the new one, is already close to the new frame's, and
 the cascade's refinement (``cascade.refine_up``) brings a close disparity to the images themselves at a fraction of
 the network's time. Each warm frame starts from the network pass, not from the warm frame before it: refined again
-and again, a disparity's sub-pixel noise wanders (docs/speed.md). A depth change since the pass beyond the
-refinement's reach shows as disagreement, as a cut does.
+and again, a disparity's sub-pixel noise wanders (docs/speed.md); a depth change since the pass beyond the
+refinement's +-4 px is not followed.
 What it cannot follow (a cut to another scene) shows as photometric disagreement: the frame's mean confidence
 falls, and then the network runs on that frame after all. Slower errors (drift at moving edges) do not show there,
 so the network also runs every ``every`` frames.

@@ -358,7 +358,7 @@ def available_rows(model: Path, checkpoint: Path | None, int8: tuple[Path, ...],
     for path in int8:  # several int8 variants (e.g. with more layers kept float) each get their own row
         name = "ort-int8" if len(int8) == 1 else f"ort-int8:{path.stem}"
         rows.append(RowSpec(name, "onnx", str(path), threads=threads))
-        rows += [RowSpec(f"{preset}-{name[4:]}", "onnx", str(path), threads=threads, preset=preset)
+        rows += [RowSpec(f"{preset}-{name.removeprefix('ort-')}", "onnx", str(path), threads=threads, preset=preset)
                  for preset in ("balanced", "fast")]
     # OpenVINO runs the graph exported for it (export_onnx --plain, <stem>_openvino.onnx) where one lies beside.
     ov_model = model.with_name(f"{model.stem}_openvino.onnx")
